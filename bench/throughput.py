@@ -10,7 +10,7 @@ Prints one JSON line per figure:
 Figures: ``peak_gflops`` (a float32 n^3 matmul, n = 4096 by default: the floor),
 ``flops_per_patch`` (XLA cost analysis of the forward pass, inference mode),
 ``train_patches_per_s`` (the full jitted, donated train step: forward, loss, backward,
-optimiser), ``infer_patches_per_s`` (forward only, best batch size),
+optimiser), ``infer_patches_per_s`` (forward only, the best "batch/chunk" layout),
 ``sampler_patches_per_s`` (PatchSampler.sample on a 100k-point cloud, 1 and 3 scales),
 ``step_ms`` (the CPU preset's train step with a fixed device batch vs. fed by
 TrainBatches + prefetch) and ``predict_points_per_s`` (a 100k-point cloud to normals,
@@ -141,19 +141,29 @@ def train_rate(config: Config, *, batch: int, repeats: int) -> tuple[float, floa
     return batch / s, flops_of(compiled) / batch
 
 
-def infer_rates(config: Config, *, batches: list[int], repeats: int,
-                variables: Any) -> dict[int, tuple[float, float]]:
-    """{batch: (patches/s, forward flops per patch)} of the jitted inference forward."""
+def infer_rates(config: Config, *, layouts: list[tuple[int, int | None]], repeats: int,
+                variables: Any) -> dict[str, tuple[float, float]]:
+    """{"B/chunk": (patches/s, forward flops per patch)} of the jitted inference forward,
+    for each (batch, chunk_size) layout (chunk None: the whole batch in one pass)."""
     mc = config.model
     out = {}
-    for b in batches:
+    for b, chunk in layouts:
         p = random_batch(config, b).patches
-        fn = jax.jit(lambda v, x: nets.apply(v, x, config=mc)[0])
+        fn = jax.jit(lambda v, x, c=chunk: nets.apply(v, x, config=mc, chunk_size=c)[0])
         compiled = fn.lower(variables, p).compile()
         s = median_time(lambda c=compiled, x=p: c(variables, x).block_until_ready(),
                         repeats=repeats)
-        out[b] = (b / s, flops_of(compiled) / b)
+        out[f"{b}/{chunk or b}"] = (b / s, flops_of(compiled) / b)
     return out
+
+
+def parse_layouts(text: str) -> list[tuple[int, int | None]]:
+    """"64,8,64/8" -> [(64, None), (8, None), (64, 8)]: batch, or batch/chunk_size."""
+    layouts = []
+    for item in text.split(","):
+        batch, _, chunk = item.partition("/")
+        layouts.append((int(batch), int(chunk) if chunk else None))
+    return layouts
 
 
 def step_with_loader(config: Config, *, steps: int, points: np.ndarray,
@@ -199,7 +209,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--configs", default=",".join(CONFIGS), help=f"subset of {CONFIGS}")
     ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--infer-batches", default="32,64,128")
+    ap.add_argument("--infer-batches", default="8,16,64,64/8,256/8",
+                    help="inference layouts: B (one pass) or B/C (nets.apply chunk_size=C, "
+                         "the layout predict uses is 64/8)")
     ap.add_argument("--matmul-n", type=int, default=4096)
     ap.add_argument("--cloud-points", type=int, default=100_000)
     ap.add_argument("--predict-points", type=int, default=20_000,
@@ -211,7 +223,7 @@ def main(argv: list[str] | None = None) -> None:
     configs = [c for c in args.configs.split(",") if c]
     if args.quick:
         configs = [c for c in configs if c in ("cpu", "paper-single")]
-        args.repeats, args.infer_batches = 2, "64"
+        args.repeats, args.infer_batches = 2, "64,64/8"
         args.predict_points, args.loader_steps = 2_000, 5
     skip = set(args.skip.split(","))
     bad = set(configs) - set(CONFIGS)
@@ -274,7 +286,7 @@ def main(argv: list[str] | None = None) -> None:
         variables = nets.init(jax.random.key(0), config.model)
         fwd_flops = None
         if "infer" not in skip:
-            rates = infer_rates(config, batches=[int(b) for b in args.infer_batches.split(",")],
+            rates = infer_rates(config, layouts=parse_layouts(args.infer_batches),
                                 repeats=args.repeats, variables=variables)
             best = max(rates, key=lambda b: rates[b][0])
             rate, fwd_flops = rates[best]
@@ -283,7 +295,7 @@ def main(argv: list[str] | None = None) -> None:
             ref = {"paper-multi": PCPNET["infer_multi"],
                    "pcpnet-equivalent": PCPNET["infer_single"]}.get(name)
             emit("infer_patches_per_s", name, rate, "patches/s", fwd_flops * rate / 1e9 / peak,
-                 batch_size=best, all_batches={b: round(r, 1) for b, (r, _) in rates.items()},
+                 layout=best, all_layouts={b: round(r, 1) for b, (r, _) in rates.items()},
                  **({"x_pcpnet": round(rate / ref, 2)} if ref else {}))
         if "train" not in skip:
             batch = config.train.batch_size

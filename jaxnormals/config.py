@@ -111,7 +111,8 @@ class TrainConfig:
     plane_loss_weight: float = 1.0
     # Seed of the parameters, patch order and dropout-free training noise.
     seed: int = 0
-    # Single-scale run folders whose subnetworks initialise a multi-scale model, one per scale.
+    # Single-scale run folders whose subnetworks initialise a multi-scale model, one per scale;
+    # or one run at all of model.scales (fine-tuning it, e.g. jaxnormals/weights/default).
     init_from: tuple[str, ...] = ()
     # Write a checkpoint every this many epochs (the best one is kept too).
     checkpoint_every_epochs: int = 1
@@ -169,10 +170,11 @@ def validate(config: Config) -> Config:
                           f"got {t.normal_loss!r}")
     if t.learning_rate <= 0:
         raise ConfigError(f"train.learning_rate must be > 0, got {t.learning_rate}")
-    if t.init_from and len(t.init_from) != len(m.scales):
+    if t.init_from and len(t.init_from) not in (1, len(m.scales)):
         raise ConfigError(
             f"train.init_from names {len(t.init_from)} runs but model.scales has "
-            f"{len(m.scales)}: give one single-scale run per scale, in the same order")
+            f"{len(m.scales)}: give one single-scale run per scale, in the same order, "
+            f"or one run trained at all of these scales")
     return config
 
 

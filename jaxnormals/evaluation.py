@@ -252,7 +252,10 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
 
         from jaxnormals import nets
 
-        return jax.jit(lambda v, p: nets.apply(v, p, config=mc)[1]["point_logits"])
+        from jaxnormals.inference import INFERENCE_CHUNK
+
+        return jax.jit(lambda v, p: nets.apply(v, p, config=mc, chunk_size=INFERENCE_CHUNK)[1][
+            "point_logits"])
 
     def plane_patches(ec: EvalCloud, centres: np.ndarray, pseed: int):
         from jaxnormals import config as config_lib

@@ -78,8 +78,10 @@ class Prediction:
 # Query positions per random-number block: block b of a query (positions 128 b ... 128 b
 # + 127) draws its patch subsets from ``np.random.default_rng([seed, b])``.
 BLOCK = 128
-# Patches per network call: on a 2-core CPU, 64 ran ~1.7x faster than 256 (cache-sized).
+# Patches per network call (sampled together by the background thread) ...
 DEFAULT_BATCH_SIZE = 64
+# ... and per chunk inside the call (nets.apply's chunk_size): cache-sized activations.
+INFERENCE_CHUNK = 8
 # Neighbours of the PCA normal used at isolated points (see `predict_cloud`).
 FALLBACK_NEIGHBOURS = 10
 
@@ -89,7 +91,8 @@ def _forward(model_config, with_logits: bool):
     """One compiled inference function per (model config, logits wanted); static shapes."""
 
     def run(variables, patches):
-        normal, extras = nets.apply(variables, patches, config=model_config)
+        normal, extras = nets.apply(variables, patches, config=model_config,
+                                    chunk_size=INFERENCE_CHUNK)
         out = (normal, extras["scale_weights"], extras["selected_scale"])
         return out + (extras["point_logits"],) if with_logits else out
 

@@ -284,22 +284,43 @@ def init(rng: jax.Array, config: ModelConfig) -> Variables:
 
 
 def apply(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
-          train: bool = False):
+          train: bool = False, chunk_size: int | None = None):
     """Runs the model: (B, S, K, 3) patches -> ((B, 3) unit normals, extras dict).
 
     Pure and jit/vmap-compatible. In train mode BatchNorm uses batch statistics and the
     updated running statistics are returned as ``extras["batch_stats"]``.
+
+    `chunk_size` (inference only): run the batch `chunk_size` patches at a time inside one
+    `lax.map`, the same function with cache-sized activations: on a 2-core CPU, chunks of 8
+    run the paper's network ~2x faster than one (64, 500, 1024) activation per layer.
     """
     check_patches(patches, config)
     model = build(config)
     if train:
+        if chunk_size is not None:
+            raise ValueError("chunk_size is for inference: BatchNorm's batch statistics in "
+                             "train mode need the whole batch at once")
         (normal, extras), updates = model.apply(variables, patches, True,
                                                 mutable=["batch_stats"])
         extras = dict(extras, batch_stats=updates["batch_stats"])
-    else:
+    elif chunk_size is None or chunk_size >= patches.shape[0]:
         normal, extras = model.apply(variables, patches, False)
+    else:
+        normal, extras = _apply_in_chunks(model, variables, patches, int(chunk_size))
     chex.assert_shape(normal, (patches.shape[0], 3))
     return normal, extras
+
+
+def _apply_in_chunks(model: NormalEstimator, variables: Variables, patches: jnp.ndarray,
+                     chunk: int):
+    """Inference `model.apply` over chunks of `chunk` patches (zero-padded at the end)."""
+    if chunk < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk}")
+    batch = patches.shape[0]
+    padded = jnp.pad(patches, ((0, -batch % chunk),) + ((0, 0),) * 3)
+    chunks = padded.reshape(-1, chunk, *patches.shape[1:])
+    out = jax.lax.map(lambda x: model.apply(variables, x, False), chunks)
+    return jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:])[:batch], out)
 
 
 # --- composing single-scale networks into a multi-scale one ----------------------------

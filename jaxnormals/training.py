@@ -200,9 +200,20 @@ def validation_rmse(model: Model, clouds, *, points_per_cloud: int, seed: int = 
 
 
 def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) -> dict[str, Any]:
-    """Variables of the multi-scale model whose subnetworks come from single-scale runs."""
+    """Initial variables from earlier runs: one single-scale run per scale (stacked into the
+    multi-scale model, the gate fresh), or one run already at all of config's scales
+    (fine-tuning, e.g. from the shipped weights: every variable restored)."""
+    scales = config.model.scales
+    if len(runs) == 1 and len(scales) > 1:
+        run_config = checkpoints.read_run_config(runs[0])
+        if run_config.model != config.model:
+            raise ConfigError(f"--init-from {runs[0]}: one run initialises a {len(scales)}-scale "
+                              f"model only when its model (scales {run_config.model.scales}, "
+                              f"widths, options) equals this config's; compare "
+                              f"{runs[0]}/config.json, or give one single-scale run per scale")
+        return checkpoints.restore_variables(runs[0], fresh)[0]
     singles = []
-    for scale, run in zip(config.model.scales, runs, strict=True):
+    for scale, run in zip(scales, runs, strict=True):
         run_config = checkpoints.read_run_config(run)
         rm = run_config.model
         if rm.num_scales != 1 or not math.isclose(rm.scales[0], scale):

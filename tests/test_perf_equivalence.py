@@ -91,3 +91,26 @@ def test_full_model_inference_matches_train_mode_on_its_own_statistics():
     np.testing.assert_allclose(np.asarray(eval_normal), np.asarray(train_normal), atol=1e-4)
     np.testing.assert_allclose(np.asarray(eval_extras["point_logits"]),
                                np.asarray(extras["point_logits"]), atol=1e-4)
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 8, 64])
+def test_chunked_inference_equals_one_pass(chunk):
+    """nets.apply(chunk_size=C) = one pass, for every output, with a ragged last chunk."""
+    config = dataclasses.replace(TINY, scales=(0.03, 0.05), pca_frame=True)
+    variables = _random_stats(nets.init(jax.random.key(0), config), seed=5)
+    patches = np.random.default_rng(6).normal(size=(10, 2, config.num_points, 3))
+    patches = jnp.asarray(patches / 3, jnp.float32)
+    whole = nets.apply(variables, patches, config=config)
+    chunked = jax.jit(lambda v, p: nets.apply(v, p, config=config, chunk_size=chunk))(
+        variables, patches)
+    assert jax.tree.structure(whole) == jax.tree.structure(chunked)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b),
+                                                         atol=2e-5, rtol=1e-5), whole, chunked)
+    assert chunked[0].shape == (10, 3)
+
+
+def test_chunked_apply_refuses_train_mode():
+    variables = nets.init(jax.random.key(0), TINY)
+    patches = jnp.zeros((4, 1, TINY.num_points, 3))
+    with pytest.raises(ValueError, match="chunk_size is for inference"):
+        nets.apply(variables, patches, config=TINY, train=True, chunk_size=2)

@@ -75,6 +75,15 @@ def test_multiscale_from_single_scale_runs(tiny_data, tmp_path):
     model = load_model(tmp_path / "multi")
     assert model.config.model.scales == (0.03, 0.05)
     assert "gate" in model.variables["params"]
+    # One run at all the scales fine-tunes it: every variable, the gate included, restored.
+    tune = tiny_config(tiny_data, **{"model.scales": "0.03,0.05",
+                                     "train.init_from": str(tmp_path / "multi")})
+    tuned = training._init_from_runs(tune, tune.train.init_from, fresh.variables)
+    chex.assert_trees_all_equal(tuned, model.variables)
+    wider = tiny_config(tiny_data, **{"model.scales": "0.03,0.05", "model.head_widths": "8",
+                                      "train.init_from": str(tmp_path / "multi")})
+    with pytest.raises(ConfigError, match="equals this config's"):
+        training._init_from_runs(wider, wider.train.init_from, fresh.variables)
 
 
 def test_init_from_with_wrong_scale_fails_before_training(tiny_data, tmp_path):
