@@ -251,7 +251,6 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         import jax
 
         from jaxnormals import nets
-
         from jaxnormals.inference import INFERENCE_CHUNK
 
         return jax.jit(lambda v, p: nets.apply(v, p, config=mc, chunk_size=INFERENCE_CHUNK)[1][
