@@ -15,8 +15,11 @@ optimiser), ``infer_patches_per_s`` (forward only, the best "batch/chunk" layout
 ``step_ms`` (the CPU preset's train step with a fixed device batch vs. fed by
 TrainBatches + prefetch) and ``predict_points_per_s`` (a 100k-point cloud to normals,
 sampling + network, with the peak resident memory). ``fraction_of_floor`` is
-flops x patches/s / peak, with the step's own XLA flop count for training, and the peak
-re-measured just before each config's figures (other load on the machine drifts).
+flops x patches/s / peak, where flops is XLA's count for the textbook computation (the
+one-pass forward; the train step without fused pooling), i.e. the work this network stands
+for, and the peak is re-measured just before each config's figures (other load drifts).
+The fused train step executes fewer flops (``executed_flops_per_patch``): its fraction is
+the speed of an implementation that did the textbook work at that rate.
 
 Configs: ``paper-single`` (paper widths, 1 scale, batch 64), ``paper-multi`` (3 scales,
 batch 16), ``pcpnet-equivalent`` (PCPNet's single-scale net: point + feature transformer,
@@ -124,13 +127,23 @@ def random_batch(config: Config, batch: int, seed: int = 0) -> PatchBatch:
     return jax.device_put(PatchBatch(patches=p, normals=n, plane_labels=y))
 
 
-def train_rate(config: Config, *, batch: int, repeats: int) -> tuple[float, float]:
-    """(patches/s, step flops per patch) of the jitted train step on a fixed device batch."""
+def textbook(config: Config) -> Config:
+    """`config` with the textbook train step (no fused pooling): the work the step stands for."""
+    return dataclasses.replace(config, model=dataclasses.replace(config.model,
+                                                                 fused_pooling=False))
+
+
+def train_rate(config: Config, *, batch: int, repeats: int) -> tuple[float, float, float]:
+    """(patches/s, nominal flops per patch, executed flops per patch) of the jitted train step
+    on a fixed device batch. Nominal: XLA's count for the textbook step (no fused pooling),
+    the work every implementation of this network does; executed: XLA's count for the step
+    that runs (its lax.map loop bodies counted once, so a lower bound)."""
     config = dataclasses.replace(config, train=dataclasses.replace(config.train,
                                                                     batch_size=batch))
     state = create_train_state(config, jax.random.key(0))
     data = random_batch(config, batch)
     compiled = make_train_step(config).lower(state, data).compile()
+    nominal = flops_of(make_train_step(textbook(config)).lower(state, data).compile())
     holder = [state]
 
     def run():
@@ -138,7 +151,7 @@ def train_rate(config: Config, *, batch: int, repeats: int) -> tuple[float, floa
         jax.block_until_ready(metrics)
 
     s = median_time(run, repeats=repeats)
-    return batch / s, flops_of(compiled) / batch
+    return batch / s, nominal / batch, flops_of(compiled) / batch
 
 
 def infer_rates(config: Config, *, layouts: list[tuple[int, int | None]], repeats: int,
@@ -153,7 +166,9 @@ def infer_rates(config: Config, *, layouts: list[tuple[int, int | None]], repeat
         compiled = fn.lower(variables, p).compile()
         s = median_time(lambda c=compiled, x=p: c(variables, x).block_until_ready(),
                         repeats=repeats)
-        out[f"{b}/{chunk or b}"] = (b / s, flops_of(compiled) / b)
+        # Flops of the one-pass forward: cost analysis counts a lax.map body only once.
+        one_pass = jax.jit(lambda v, x: nets.apply(v, x, config=mc)[0]).lower(variables, p)
+        out[f"{b}/{chunk or b}"] = (b / s, flops_of(one_pass.compile()) / b)
     return out
 
 
@@ -299,10 +314,11 @@ def main(argv: list[str] | None = None) -> None:
                  **({"x_pcpnet": round(rate / ref, 2)} if ref else {}))
         if "train" not in skip:
             batch = config.train.batch_size
-            rate, step_flops = train_rate(config, batch=batch, repeats=args.repeats)
+            rate, step_flops, executed = train_rate(config, batch=batch, repeats=args.repeats)
             ref = PCPNET["train_single"] if name == "pcpnet-equivalent" else None
             emit("train_patches_per_s", name, rate, "patches/s", step_flops * rate / 1e9 / peak,
                  batch_size=batch, step_flops_per_patch=round(step_flops),
+                 executed_flops_per_patch=round(executed),
                  **({"x_pcpnet": round(rate / ref, 2)} if ref else {}))
 
 

@@ -60,6 +60,10 @@ class ModelConfig:
     dtype: str = "float32"
     # BatchNorm running-average momentum (0.9 = PyTorch's momentum 0.1).
     bn_momentum: float = 0.9
+    # Train mode: compute each max-pooled layer (+ BatchNorm) without its (B, K, W) activation
+    # and with a sparse gradient (nets._pooled_dense_bn_train); the same function. False runs
+    # the textbook computation (benchmarks and equivalence tests).
+    fused_pooling: bool = True
 
     @property
     def num_scales(self) -> int:

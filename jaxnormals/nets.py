@@ -16,6 +16,7 @@ network and a multi-scale model is initialised by stacking single-scale checkpoi
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -40,7 +41,8 @@ class SharedMLP(nn.Module):
     """Dense -> BatchNorm -> ReLU per layer, applied to the last axis (per point or per patch).
 
     BatchNorm statistics are taken over every leading axis (patches and points), as
-    PCPNet's Conv1d + BatchNorm1d do.
+    PCPNet's Conv1d + BatchNorm1d do. With ``pool_max`` the input is (B, K, C) points and
+    the output the (B, W) max over the K points of the last layer.
     """
 
     widths: Sequence[int]
@@ -48,24 +50,164 @@ class SharedMLP(nn.Module):
     momentum: float = 0.9
     # PointNet's last per-point layer has BatchNorm but no ReLU before pooling.
     last_activation: bool = True
+    # Max-pool the last layer over the points axis (-2).
+    pool_max: bool = False
 
     # In inference, fold each BatchNorm's running statistics into its Dense layer (one
     # matmul + bias instead of matmul, bias, normalise); same function, same parameters.
     fold_batchnorm: bool = True
+    # In training with pool_max, compute the last layer + BatchNorm + max pool without its
+    # (B, K, W) activation (`_pooled_dense_bn_train`); same function, same parameters.
+    fuse_pool: bool = True
 
     @nn.compact
     def __call__(self, x: jnp.ndarray, train: bool) -> jnp.ndarray:
         fold = self.fold_batchnorm and not train and not self.is_initializing()
+        fuse = self.pool_max and self.fuse_pool and train and not self.is_initializing()
+        last = len(self.widths) - 1
         for i, width in enumerate(self.widths):
+            if fuse and i == last:
+                return _pooled_dense_bn_train(
+                    x, _DenseParams(width, name=f"Dense_{i}")(x.shape[-1]),
+                    _BatchNormParams(width, self.momentum, name=f"BatchNorm_{i}"),
+                    dtype=self.dtype, relu=self.last_activation)
             if fold:
                 x = _folded_dense_bn(x, self.variables, i, self.dtype)
             else:
                 x = nn.Dense(width, dtype=self.dtype, name=f"Dense_{i}")(x)
                 x = nn.BatchNorm(use_running_average=not train, momentum=self.momentum,
                                  dtype=self.dtype, name=f"BatchNorm_{i}")(x)
-            if self.last_activation or i < len(self.widths) - 1:
+            if self.last_activation or i < last:
                 x = nn.relu(x)
-        return x
+        return jnp.max(x, axis=-2) if self.pool_max else x
+
+
+class _DenseParams(nn.Module):
+    """The variables of an `nn.Dense` (same names, shapes, initialisers), not applied."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, in_features: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                            (in_features, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        return kernel, bias
+
+
+class _BatchNormParams(nn.Module):
+    """The variables of an `nn.BatchNorm` (scale, bias; running mean, var), not applied."""
+
+    features: int
+    momentum: float
+
+    def setup(self):
+        self.scale = self.param("scale", nn.initializers.ones_init(), (self.features,),
+                                jnp.float32)
+        self.bias = self.param("bias", nn.initializers.zeros_init(), (self.features,),
+                               jnp.float32)
+        self.ra_mean = self.variable("batch_stats", "mean", jnp.zeros, (self.features,),
+                                     jnp.float32)
+        self.ra_var = self.variable("batch_stats", "var", jnp.ones, (self.features,),
+                                    jnp.float32)
+
+    def update(self, mean: jnp.ndarray, var: jnp.ndarray) -> None:
+        """One running-average step with batch statistics, as `nn.BatchNorm` does."""
+        self.ra_mean.value = self.momentum * self.ra_mean.value + (1 - self.momentum) * mean
+        self.ra_var.value = self.momentum * self.ra_var.value + (1 - self.momentum) * var
+
+
+# Patches per step of the fused pooled layer's loop: its (chunk, K, W) block stays in cache.
+POOL_CHUNK = 4
+
+
+def _pooled_dense_bn_train(x: jnp.ndarray, dense: tuple[jnp.ndarray, jnp.ndarray],
+                           bn: _BatchNormParams, *, dtype: Any, relu: bool) -> jnp.ndarray:
+    """max_k [ReLU](BatchNorm_train(x_k W + b)) for x (B, K, C) -> (B, W), never holding the
+    (B, K, W) activation, which on the paper's widths is the step's largest tensor.
+
+    BatchNorm's batch statistics of z = x W + b follow from x's first two moments:
+    mean(z) = mean(x) W + b and var(z)_j = w_j^T Cov(x) w_j (a C x C matrix). BatchNorm
+    and ReLU are monotone per channel (increasing where gamma >= 0, decreasing where
+    gamma < 0), so the max over points of the normalised output is the normalised max of
+    z, or of its min: `_max_min_over_points` gives both, chunk by chunk, with a custom
+    gradient that touches only the arg-max/arg-min rows. Updates bn's running statistics.
+    """
+    kernel, bias = dense
+    chex.assert_rank(x, 3)
+    stats_dtype = jnp.promote_types(x.dtype, jnp.float32)  # as flax's BatchNorm
+    x_stats = x.astype(stats_dtype)
+    mean_x = jnp.mean(x_stats, axis=(0, 1))
+    centred = (x_stats - mean_x).reshape(-1, x.shape[-1])
+    cov_x = centred.T @ centred / centred.shape[0]
+    mean_z = mean_x @ kernel + bias
+    var_z = jnp.maximum(jnp.sum(kernel * (cov_x @ kernel), axis=0), 0.0)
+    bn.update(mean_z, var_z)
+    zmax, zmin = _max_min_over_points(x.astype(dtype), kernel.astype(dtype), POOL_CHUNK)
+    gain = bn.scale * jax.lax.rsqrt(var_z + 1e-5)
+    extreme = jnp.where(gain >= 0, zmax.astype(stats_dtype), zmin.astype(stats_dtype))
+    y = (extreme + bias - mean_z) * gain + bn.bias
+    return (nn.relu(y) if relu else y).astype(dtype)
+
+
+def _blocks(chunk: int, *arrays) -> list[jnp.ndarray]:
+    """Each (B, ...) array as (ceil(B / chunk), chunk, ...) blocks, zero-padded at the end."""
+    pad = -arrays[0].shape[0] % chunk
+    return [jnp.pad(a, ((0, pad),) + ((0, 0),) * (a.ndim - 1)).reshape(-1, chunk, *a.shape[1:])
+            for a in arrays]
+
+
+def _chunked(fn, chunk: int, *arrays):
+    """lax.map of fn over `chunk`-row blocks of arrays; per-row results un-blocked to (B, ...)."""
+    batch = arrays[0].shape[0]
+    out = jax.lax.map(lambda xs: fn(*xs), _blocks(chunk, *arrays))
+    return jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:])[:batch], out)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _max_min_over_points(x: jnp.ndarray, kernel: jnp.ndarray, chunk: int):
+    """(max_k, min_k) of x @ kernel for x (B, K, C), kernel (C, W): two (B, W) arrays."""
+    zmax, zmin, _, _ = _max_min_and_args(x, kernel, chunk)
+    return zmax, zmin
+
+
+def _max_min_and_args(x, kernel, chunk):
+    def block(xb):
+        z = xb @ kernel
+        zmax, zmin = z.max(1), z.min(1)
+        # First index of the extreme, as a plain min-reduction: XLA:CPU's variadic
+        # argmax/argmin reductions are several times slower than the matmul itself.
+        rows = jnp.arange(z.shape[1], dtype=jnp.int32)[None, :, None]
+        first = lambda hit: jnp.min(jnp.where(hit, rows, z.shape[1]), axis=1)  # noqa: E731
+        return zmax, zmin, first(z == zmax[:, None]), first(z == zmin[:, None])
+
+    return _chunked(block, chunk, x)
+
+
+def _max_min_fwd(x, kernel, chunk):
+    zmax, zmin, imax, imin = _max_min_and_args(x, kernel, chunk)
+    return (zmax, zmin), (x, kernel, imax, imin)
+
+
+def _max_min_bwd(chunk, residuals, grads):
+    """Only the arg-max / arg-min row of each (patch, channel) receives gradient: dW gathers
+    those rows of x, dx scatter-adds g w_j into them; no (B, K, W) array is formed."""
+    del chunk
+    x, kernel, imax, imin = residuals
+    batch, k, c = x.shape
+    flat_x = x.reshape(batch * k, c)
+    offsets = (jnp.arange(batch, dtype=jnp.int32) * k)[:, None]
+    rows = jnp.concatenate([imax + offsets, imin + offsets], axis=1).reshape(-1)  # (B*2W,)
+    g = jnp.concatenate(grads, axis=1).astype(x.dtype)  # (B, 2W)
+    picked = jnp.take(flat_x, rows, axis=0).reshape(batch, -1, c)  # (B, 2W, C)
+    dkernel = jnp.einsum("bjc,bj->cj", picked, g)
+    dkernel = dkernel[:, :kernel.shape[1]] + dkernel[:, kernel.shape[1]:]
+    updates = (g[:, :, None] * jnp.concatenate([kernel.T, kernel.T])[None]).reshape(-1, c)
+    dx = jnp.zeros_like(flat_x).at[rows].add(updates).reshape(x.shape)
+    return dx, dkernel.astype(kernel.dtype)
+
+
+_max_min_over_points.defvjp(_max_min_fwd, _max_min_bwd)
 
 
 def _folded_dense_bn(x: jnp.ndarray, variables: Any, i: int, dtype: Any) -> jnp.ndarray:
@@ -95,8 +237,8 @@ class QuaternionTransformer(nn.Module):
     @nn.compact
     def __call__(self, patches: jnp.ndarray, train: bool) -> jnp.ndarray:
         c, dtype = self.config, _dtype(self.config)
-        h = SharedMLP(c.stn_point_widths, dtype, c.bn_momentum)(patches, train)
-        h = jnp.max(h, axis=-2)
+        h = SharedMLP(c.stn_point_widths, dtype, c.bn_momentum, pool_max=True,
+                      fuse_pool=c.fused_pooling)(patches, train)
         h = SharedMLP(c.stn_fc_widths, dtype, c.bn_momentum)(h, train)
         identity = np.array([1.0, 0.0, 0.0, 0.0], np.float32)
         q = nn.Dense(4, kernel_init=nn.initializers.zeros,
@@ -116,8 +258,8 @@ class FeatureTransformer(nn.Module):
     @nn.compact
     def __call__(self, feats: jnp.ndarray, train: bool) -> jnp.ndarray:
         c, dtype, d = self.config, _dtype(self.config), self.features
-        h = SharedMLP(c.stn_point_widths, dtype, c.bn_momentum)(feats, train)
-        h = jnp.max(h, axis=-2)
+        h = SharedMLP(c.stn_point_widths, dtype, c.bn_momentum, pool_max=True,
+                      fuse_pool=c.fused_pooling)(feats, train)
         h = SharedMLP(c.stn_fc_widths, dtype, c.bn_momentum)(h, train)
         eye = np.eye(d, dtype=np.float32).reshape(-1)
         m = nn.Dense(d * d, kernel_init=nn.initializers.zeros,
@@ -184,11 +326,14 @@ class SingleScaleNet(nn.Module):
             transform = FeatureTransformer(c, c.point_widths_1[-1], name="fstn")(
                 point_feats, train)
             point_feats = jnp.einsum("bki,bij->bkj", point_feats, transform.astype(dtype))
-        deep_feats = SharedMLP(c.point_widths_2, dtype, c.bn_momentum, last_activation=False,
-                               name="point_mlp_2")(point_feats, train)
-
-        pooled = (jnp.mean(deep_feats, axis=-2) if c.pooling == "mean"
-                  else jnp.max(deep_feats, axis=-2))
+        deep_mlp = SharedMLP(c.point_widths_2, dtype, c.bn_momentum, last_activation=False,
+                             pool_max=c.pooling == "max", fuse_pool=c.fused_pooling,
+                             name="point_mlp_2")
+        if c.pooling == "max":
+            pooled = deep_mlp(point_feats, train)
+        else:  # the per-point deep features are needed (mean, or weighted below)
+            deep_feats = deep_mlp(point_feats, train)
+            pooled = jnp.mean(deep_feats, axis=-2)
         if c.plane_classifier:
             logits = PlaneClassifier(c, name="classifier")(point_feats, pooled, train)
         else:

@@ -13,6 +13,7 @@ import pytest
 
 from jaxnormals import nets
 from jaxnormals.config import ModelConfig
+from jaxnormals.sampling import PatchBatch
 
 TINY = ModelConfig(scales=(0.05,), num_points=32, stn_point_widths=(8, 16), stn_fc_widths=(16,),
                    point_widths_1=(8, 8), point_widths_2=(8, 16), classifier_widths=(16, 8),
@@ -114,3 +115,84 @@ def test_chunked_apply_refuses_train_mode():
     patches = jnp.zeros((4, 1, TINY.num_points, 3))
     with pytest.raises(ValueError, match="chunk_size is for inference"):
         nets.apply(variables, patches, config=TINY, train=True, chunk_size=2)
+
+
+def _negate_some_gammas(variables):
+    """BatchNorm scales of both signs: the fused pooling then needs the min as well."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, x: x * jnp.where(jnp.arange(x.shape[-1]) % 3 == 0, -1.5, 1.0)
+        if path[-1].key == "scale" else x, variables)
+
+
+@pytest.mark.parametrize("relu", [True, False])
+@pytest.mark.parametrize("duplicates", [False, True])
+def test_fused_pooled_layer_equals_textbook_in_train_mode(relu, duplicates):
+    """max-pooled Dense + BatchNorm(batch stats) [+ ReLU]: outputs, running statistics and
+    gradients (parameters and input) equal the unfused flax layers. 11 patches: not a
+    multiple of the chunk. Duplicated points tie at the max; their parameter gradient is
+    the same however a tie is split."""
+    rng = np.random.default_rng(7)
+    x = rng.normal(size=(11, 40, 5)).astype(np.float32)
+    if duplicates:
+        x[:, 20:] = x[:, :20]
+    x = jnp.asarray(x)
+    fused = nets.SharedMLP((8, 16, 24), last_activation=relu, pool_max=True)
+    plain = nets.SharedMLP((8, 16, 24), last_activation=relu, pool_max=True, fuse_pool=False)
+    variables = _negate_some_gammas(_random_stats(fused.init(jax.random.key(0), x, False), 8))
+    weights = jnp.asarray(rng.normal(size=(11, 24)), jnp.float32)
+
+    def loss(params, x, module):
+        y, updates = module.apply({"params": params, "batch_stats": variables["batch_stats"]},
+                                  x, True, mutable=["batch_stats"])
+        return jnp.sum(jnp.tanh(y) * weights), (y, updates)
+
+    grad = jax.grad(loss, argnums=(0, 1), has_aux=True)
+    (gp_f, gx_f), (y_f, u_f) = grad(variables["params"], x, fused)
+    (gp_p, gx_p), (y_p, u_p) = grad(variables["params"], x, plain)
+    assert y_f.shape == (11, 24)
+    np.testing.assert_allclose(np.asarray(y_f), np.asarray(y_p), atol=1e-5, rtol=1e-5)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b),
+                                                         atol=1e-5, rtol=1e-5), u_f, u_p)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b),
+                                                         atol=1e-5, rtol=1e-4), gp_f, gp_p)
+    if not duplicates:  # ties split differently between identical rows; their sum agrees
+        np.testing.assert_allclose(np.asarray(gx_f), np.asarray(gx_p), atol=1e-5, rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(gx_f.sum(axis=1)), np.asarray(gx_p.sum(axis=1)),
+                               atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("extra", [{}, {"feature_transform": True, "plane_classifier": False},
+                                   {"pca_frame": True, "scales": (0.03, 0.05)}])
+def test_fused_pooling_model_step_equals_textbook(extra):
+    """The whole model's train-mode loss gradient with fused pooling = without."""
+    from jaxnormals import losses
+
+    base = dataclasses.replace(TINY, **extra)
+    textbook = dataclasses.replace(base, fused_pooling=False)
+    variables = _negate_some_gammas(_random_stats(nets.init(jax.random.key(0), base), seed=9))
+    rng = np.random.default_rng(10)
+    patches = rng.normal(size=(6, base.num_scales, base.num_points, 3)).astype(np.float32) / 3
+    normals = rng.normal(size=(6, 3)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    labels = (rng.random((6, base.num_scales, base.num_points)) < 0.5).astype(np.float32)
+
+    def loss(params, config):
+        normal, extras = nets.apply({"params": params, "batch_stats": variables["batch_stats"]},
+                                    patches, config=config, train=True)
+        batch = PatchBatch(patches=patches, normals=normals, plane_labels=labels)
+        value, _ = losses.multitask_loss(extras, batch)
+        return value, extras["batch_stats"]
+
+    (l_f, s_f), g_f = jax.value_and_grad(loss, has_aux=True)(variables["params"], base)
+    (l_t, s_t), g_t = jax.value_and_grad(loss, has_aux=True)(variables["params"], textbook)
+    np.testing.assert_allclose(float(l_f), float(l_t), rtol=1e-5)
+
+    def close(a, b):
+        # float32 round-off (the variance from Cov(x) vs from z), amplified by train-mode
+        # BatchNorm over 6 patches in the head: relative to each leaf's largest entry. (A
+        # Dense bias before a BatchNorm has gradient 0: its entries are round-off, ~3e-6.)
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.max(np.abs(a - b)) <= 3e-4 * np.max(np.abs(b)) + 1e-5
+
+    jax.tree.map(close, g_f, g_t)
+    jax.tree.map(close, s_f, s_t)
