@@ -16,7 +16,6 @@ network and a multi-scale model is initialised by stacking single-scale checkpoi
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -26,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxnormals import pooling
 from jaxnormals.config import ModelConfig
 from jaxnormals.errors import InputError
 from jaxnormals.geometry import normalize, pca_frame, quaternion_to_matrix
@@ -117,8 +117,6 @@ class _BatchNormParams(nn.Module):
         self.ra_var.value = self.momentum * self.ra_var.value + (1 - self.momentum) * var
 
 
-# Patches per step of the fused pooled layer's loop: its (chunk, K, W) block stays in cache.
-POOL_CHUNK = 4
 
 
 def _pooled_dense_bn_train(x: jnp.ndarray, dense: tuple[jnp.ndarray, jnp.ndarray],
@@ -130,7 +128,7 @@ def _pooled_dense_bn_train(x: jnp.ndarray, dense: tuple[jnp.ndarray, jnp.ndarray
     mean(z) = mean(x) W + b and var(z)_j = w_j^T Cov(x) w_j (a C x C matrix). BatchNorm
     and ReLU are monotone per channel (increasing where gamma >= 0, decreasing where
     gamma < 0), so the max over points of the normalised output is the normalised max of
-    z, or of its min: `_max_min_over_points` gives both, chunk by chunk, with a custom
+    z, or of its min: `pooling.max_min_over_points` gives both, chunk by chunk, with a custom
     gradient that touches only the arg-max/arg-min rows. Updates bn's running statistics.
     """
     kernel, bias = dense
@@ -143,71 +141,14 @@ def _pooled_dense_bn_train(x: jnp.ndarray, dense: tuple[jnp.ndarray, jnp.ndarray
     mean_z = mean_x @ kernel + bias
     var_z = jnp.maximum(jnp.sum(kernel * (cov_x @ kernel), axis=0), 0.0)
     bn.update(mean_z, var_z)
-    zmax, zmin = _max_min_over_points(x.astype(dtype), kernel.astype(dtype), POOL_CHUNK)
+    zmax, zmin = pooling.max_min_over_points(x.astype(dtype), kernel.astype(dtype),
+                                             pooling.POOL_CHUNK)
     gain = bn.scale * jax.lax.rsqrt(var_z + 1e-5)
     extreme = jnp.where(gain >= 0, zmax.astype(stats_dtype), zmin.astype(stats_dtype))
     y = (extreme + bias - mean_z) * gain + bn.bias
     return (nn.relu(y) if relu else y).astype(dtype)
 
 
-def _blocks(chunk: int, *arrays) -> list[jnp.ndarray]:
-    """Each (B, ...) array as (ceil(B / chunk), chunk, ...) blocks, zero-padded at the end."""
-    pad = -arrays[0].shape[0] % chunk
-    return [jnp.pad(a, ((0, pad),) + ((0, 0),) * (a.ndim - 1)).reshape(-1, chunk, *a.shape[1:])
-            for a in arrays]
-
-
-def _chunked(fn, chunk: int, *arrays):
-    """lax.map of fn over `chunk`-row blocks of arrays; per-row results un-blocked to (B, ...)."""
-    batch = arrays[0].shape[0]
-    out = jax.lax.map(lambda xs: fn(*xs), _blocks(chunk, *arrays))
-    return jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:])[:batch], out)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _max_min_over_points(x: jnp.ndarray, kernel: jnp.ndarray, chunk: int):
-    """(max_k, min_k) of x @ kernel for x (B, K, C), kernel (C, W): two (B, W) arrays."""
-    zmax, zmin, _, _ = _max_min_and_args(x, kernel, chunk)
-    return zmax, zmin
-
-
-def _max_min_and_args(x, kernel, chunk):
-    def block(xb):
-        z = xb @ kernel
-        zmax, zmin = z.max(1), z.min(1)
-        # First index of the extreme, as a plain min-reduction: XLA:CPU's variadic
-        # argmax/argmin reductions are several times slower than the matmul itself.
-        rows = jnp.arange(z.shape[1], dtype=jnp.int32)[None, :, None]
-        first = lambda hit: jnp.min(jnp.where(hit, rows, z.shape[1]), axis=1)  # noqa: E731
-        return zmax, zmin, first(z == zmax[:, None]), first(z == zmin[:, None])
-
-    return _chunked(block, chunk, x)
-
-
-def _max_min_fwd(x, kernel, chunk):
-    zmax, zmin, imax, imin = _max_min_and_args(x, kernel, chunk)
-    return (zmax, zmin), (x, kernel, imax, imin)
-
-
-def _max_min_bwd(chunk, residuals, grads):
-    """Only the arg-max / arg-min row of each (patch, channel) receives gradient: dW gathers
-    those rows of x, dx scatter-adds g w_j into them; no (B, K, W) array is formed."""
-    del chunk
-    x, kernel, imax, imin = residuals
-    batch, k, c = x.shape
-    flat_x = x.reshape(batch * k, c)
-    offsets = (jnp.arange(batch, dtype=jnp.int32) * k)[:, None]
-    rows = jnp.concatenate([imax + offsets, imin + offsets], axis=1).reshape(-1)  # (B*2W,)
-    g = jnp.concatenate(grads, axis=1).astype(x.dtype)  # (B, 2W)
-    picked = jnp.take(flat_x, rows, axis=0).reshape(batch, -1, c)  # (B, 2W, C)
-    dkernel = jnp.einsum("bjc,bj->cj", picked, g)
-    dkernel = dkernel[:, :kernel.shape[1]] + dkernel[:, kernel.shape[1]:]
-    updates = (g[:, :, None] * jnp.concatenate([kernel.T, kernel.T])[None]).reshape(-1, c)
-    dx = jnp.zeros_like(flat_x).at[rows].add(updates).reshape(x.shape)
-    return dx, dkernel.astype(kernel.dtype)
-
-
-_max_min_over_points.defvjp(_max_min_fwd, _max_min_bwd)
 
 
 def _folded_dense_bn(x: jnp.ndarray, variables: Any, i: int, dtype: Any) -> jnp.ndarray:
@@ -461,11 +402,7 @@ def _apply_in_chunks(model: NormalEstimator, variables: Variables, patches: jnp.
     """Inference `model.apply` over chunks of `chunk` patches (zero-padded at the end)."""
     if chunk < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk}")
-    batch = patches.shape[0]
-    padded = jnp.pad(patches, ((0, -batch % chunk),) + ((0, 0),) * 3)
-    chunks = padded.reshape(-1, chunk, *patches.shape[1:])
-    out = jax.lax.map(lambda x: model.apply(variables, x, False), chunks)
-    return jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:])[:batch], out)
+    return pooling.chunked(lambda x: model.apply(variables, x, False), chunk, patches)
 
 
 # --- composing single-scale networks into a multi-scale one ----------------------------
