@@ -251,9 +251,10 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         import jax
 
         from jaxnormals import nets
-        from jaxnormals.inference import INFERENCE_CHUNK
+        from jaxnormals.inference import inference_chunk
 
-        return jax.jit(lambda v, p: nets.apply(v, p, config=mc, chunk_size=INFERENCE_CHUNK)[1][
+        chunk = inference_chunk(mc)
+        return jax.jit(lambda v, p: nets.apply(v, p, config=mc, chunk_size=chunk)[1][
             "point_logits"])
 
     def plane_patches(ec: EvalCloud, centres: np.ndarray, pseed: int):

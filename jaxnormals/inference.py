@@ -80,8 +80,19 @@ class Prediction:
 BLOCK = 128
 # Patches per network call (sampled together by the background thread) ...
 DEFAULT_BATCH_SIZE = 64
-# ... and per chunk inside the call (nets.apply's chunk_size): cache-sized activations.
+# ... and per chunk inside the call (nets.apply's chunk_size) for wide networks, whose
+# (batch, K, width) activations overflow the cache: on the 2-core CPU the paper's widths (1024)
+# ran 2.2x faster in chunks of 8 (`bench/throughput.py`, layout 64/8 vs 64/64); the CPU
+# preset's (256) ran 5% slower, and predicting a 100k-point cloud 20% slower, so it is not
+# chunked.
 INFERENCE_CHUNK = 8
+CHUNK_FROM_WIDTH = 512
+
+
+def inference_chunk(model_config) -> int | None:
+    """The chunk_size `predict_cloud` uses for a model: INFERENCE_CHUNK for wide ones."""
+    widest = max(model_config.stn_point_widths[-1], model_config.point_widths_2[-1])
+    return INFERENCE_CHUNK if widest >= CHUNK_FROM_WIDTH else None
 # Neighbours of the PCA normal used at isolated points (see `predict_cloud`).
 FALLBACK_NEIGHBOURS = 10
 
@@ -92,7 +103,7 @@ def _forward(model_config, with_logits: bool):
 
     def run(variables, patches):
         normal, extras = nets.apply(variables, patches, config=model_config,
-                                    chunk_size=INFERENCE_CHUNK)
+                                    chunk_size=inference_chunk(model_config))
         out = (normal, extras["scale_weights"], extras["selected_scale"])
         return out + (extras["point_logits"],) if with_logits else out
 
