@@ -128,7 +128,7 @@ def _pooled_dense_bn_train(x: jnp.ndarray, dense: tuple[jnp.ndarray, jnp.ndarray
     mean(z) = mean(x) W + b and var(z)_j = w_j^T Cov(x) w_j (a C x C matrix). BatchNorm
     and ReLU are monotone per channel (increasing where gamma >= 0, decreasing where
     gamma < 0), so the max over points of the normalised output is the normalised max of
-    z, or of its min: `pooling.max_min_over_points` gives both, chunk by chunk, with a custom
+    z, or of its min: `pooling.extreme_over_points` gives it, chunk by chunk, with a custom
     gradient that touches only the arg-max/arg-min rows. Updates bn's running statistics.
     """
     kernel, bias = dense
@@ -141,10 +141,9 @@ def _pooled_dense_bn_train(x: jnp.ndarray, dense: tuple[jnp.ndarray, jnp.ndarray
     mean_z = mean_x @ kernel + bias
     var_z = jnp.maximum(jnp.sum(kernel * (cov_x @ kernel), axis=0), 0.0)
     bn.update(mean_z, var_z)
-    zmax, zmin = pooling.max_min_over_points(x.astype(dtype), kernel.astype(dtype),
-                                             pooling.POOL_CHUNK)
     gain = bn.scale * jax.lax.rsqrt(var_z + 1e-5)
-    extreme = jnp.where(gain >= 0, zmax.astype(stats_dtype), zmin.astype(stats_dtype))
+    extreme = pooling.extreme_over_points(x.astype(dtype), kernel.astype(dtype), gain >= 0,
+                                          pooling.POOL_CHUNK).astype(stats_dtype)
     y = (extreme + bias - mean_z) * gain + bn.bias
     return (nn.relu(y) if relu else y).astype(dtype)
 

@@ -199,20 +199,23 @@ def test_fused_pooling_model_step_equals_textbook(extra):
 
 
 @pytest.mark.parametrize("chunk", [1, 3, 4, 16])
-def test_max_min_over_points_and_its_gradient(chunk):
+def test_extreme_over_points_and_its_gradient(chunk):
     """Values and vector-Jacobian products equal jnp.max / jnp.min of the full product."""
     from jaxnormals import pooling
 
     rng = np.random.default_rng(11)
     x = jnp.asarray(rng.normal(size=(7, 30, 5)), jnp.float32)
     kernel = jnp.asarray(rng.normal(size=(5, 9)), jnp.float32)
-    gmax, gmin = (jnp.asarray(rng.normal(size=(7, 9)), jnp.float32) for _ in range(2))
+    take_max = jnp.asarray([True, False, True, True, False, False, True, False, True])
+    g = jnp.asarray(rng.normal(size=(7, 9)), jnp.float32)
 
     def textbook(x, kernel):
         z = x @ kernel
-        return z.max(axis=1), z.min(axis=1)
+        return jnp.where(take_max, z.max(axis=1), z.min(axis=1))
 
-    got, vjp = jax.vjp(lambda x, k: pooling.max_min_over_points(x, k, chunk), x, kernel)
+    got, vjp = jax.vjp(lambda x, k: pooling.extreme_over_points(x, k, take_max, chunk),
+                       x, kernel)
     want, vjp_ref = jax.vjp(textbook, x, kernel)
-    for a, b in zip(got + vjp((gmax, gmin)), want + vjp_ref((gmax, gmin)), strict=True):
+    assert got.shape == (7, 9)
+    for a, b in zip((got, *vjp(g)), (want, *vjp_ref(g)), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5, rtol=1e-5)
