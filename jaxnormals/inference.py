@@ -82,9 +82,9 @@ BLOCK = 128
 DEFAULT_BATCH_SIZE = 64
 # ... and per chunk inside the call (nets.apply's chunk_size) for wide networks, whose
 # (batch, K, width) activations overflow the cache: on the 2-core CPU the paper's widths (1024)
-# ran 2.2x faster in chunks of 8 (`bench/throughput.py`, layout 64/8 vs 64/64); the CPU
-# preset's (256) ran 5% slower, and predicting a 100k-point cloud 20% slower, so it is not
-# chunked.
+# ran 2.1-2.2x faster in chunks of 8 (`bench/throughput.py`, layout 64/8 vs 64/64); the CPU
+# preset's (256) ran 5-19% slower, and predicting a 100k-point cloud 20% slower, so it is
+# not chunked.
 INFERENCE_CHUNK = 8
 CHUNK_FROM_WIDTH = 512
 
