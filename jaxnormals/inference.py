@@ -87,14 +87,14 @@ DEFAULT_BATCH_SIZE = 64
 # not chunked.
 INFERENCE_CHUNK = 8
 CHUNK_FROM_WIDTH = 512
+# Neighbours of the PCA normal used at isolated points (see `predict_cloud`).
+FALLBACK_NEIGHBOURS = 10
 
 
 def inference_chunk(model_config) -> int | None:
     """The chunk_size `predict_cloud` uses for a model: INFERENCE_CHUNK for wide ones."""
     widest = max(model_config.stn_point_widths[-1], model_config.point_widths_2[-1])
     return INFERENCE_CHUNK if widest >= CHUNK_FROM_WIDTH else None
-# Neighbours of the PCA normal used at isolated points (see `predict_cloud`).
-FALLBACK_NEIGHBOURS = 10
 
 
 @functools.lru_cache(maxsize=16)

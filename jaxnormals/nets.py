@@ -117,8 +117,6 @@ class _BatchNormParams(nn.Module):
         self.ra_var.value = self.momentum * self.ra_var.value + (1 - self.momentum) * var
 
 
-
-
 def _pooled_dense_bn_train(x: jnp.ndarray, dense: tuple[jnp.ndarray, jnp.ndarray],
                            bn: _BatchNormParams, *, dtype: Any, relu: bool) -> jnp.ndarray:
     """max_k [ReLU](BatchNorm_train(x_k W + b)) for x (B, K, C) -> (B, W), never holding the
@@ -146,8 +144,6 @@ def _pooled_dense_bn_train(x: jnp.ndarray, dense: tuple[jnp.ndarray, jnp.ndarray
                                           pooling.POOL_CHUNK).astype(stats_dtype)
     y = (extreme + bias - mean_z) * gain + bn.bias
     return (nn.relu(y) if relu else y).astype(dtype)
-
-
 
 
 def _folded_dense_bn(x: jnp.ndarray, variables: Any, i: int, dtype: Any) -> jnp.ndarray:

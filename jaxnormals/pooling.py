@@ -4,9 +4,8 @@
 computed a few patches at a time (the (chunk, K, W) product stays in cache and the (B, K, W)
 one is never formed), with a custom gradient: d(max_k z_k) reaches only the arg-max row, so
 the backward pass gathers and scatters W rows per patch instead of multiplying two (B K, W)
-matrices. The network's
-train-mode pooled layers (`nets._pooled_dense_bn_train`) are built on it; `chunked` also
-runs inference in cache-sized chunks (`nets.apply(chunk_size=...)`).
+matrices. The network's train-mode pooled layers (`nets._pooled_dense_bn_train`) are built
+on it; `chunked` also runs inference in cache-sized chunks (`nets.apply(chunk_size=...)`).
 """
 
 from __future__ import annotations
@@ -22,7 +21,7 @@ import numpy as np
 POOL_CHUNK = 4
 
 
-def blocks(chunk: int, *arrays) -> list[jnp.ndarray]:
+def _blocks(chunk: int, *arrays) -> list[jnp.ndarray]:
     """Each (B, ...) array as (ceil(B / chunk), chunk, ...) blocks, zero-padded at the end."""
     pad = -arrays[0].shape[0] % chunk
     return [jnp.pad(a, ((0, pad),) + ((0, 0),) * (a.ndim - 1)).reshape(-1, chunk, *a.shape[1:])
@@ -32,7 +31,7 @@ def blocks(chunk: int, *arrays) -> list[jnp.ndarray]:
 def chunked(fn, chunk: int, *arrays):
     """lax.map of fn over `chunk`-row blocks of arrays; per-row results un-blocked to (B, ...)."""
     batch = arrays[0].shape[0]
-    out = jax.lax.map(lambda xs: fn(*xs), blocks(chunk, *arrays))
+    out = jax.lax.map(lambda xs: fn(*xs), _blocks(chunk, *arrays))
     return jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:])[:batch], out)
 
 
