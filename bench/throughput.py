@@ -159,6 +159,11 @@ def infer_rates(config: Config, *, layouts: list[tuple[int, int | None]], repeat
     """{"B/chunk": (patches/s, forward flops per patch)} of the jitted inference forward,
     for each (batch, chunk_size) layout (chunk None: the whole batch in one pass)."""
     mc = config.model
+    # Flops per patch of the one-pass normals forward, for every layout (cost analysis counts
+    # a lax.map body once, so a chunked executable's own count would be too low).
+    one_pass = jax.jit(lambda v, x: nets.apply(v, x, config=mc)[0])
+    probe = random_batch(config, layouts[0][0]).patches
+    flops = flops_of(one_pass.lower(variables, probe).compile()) / layouts[0][0]
     out = {}
     for b, chunk in layouts:
         p = random_batch(config, b).patches
@@ -166,9 +171,7 @@ def infer_rates(config: Config, *, layouts: list[tuple[int, int | None]], repeat
         compiled = fn.lower(variables, p).compile()
         s = median_time(lambda c=compiled, x=p: c(variables, x).block_until_ready(),
                         repeats=repeats)
-        # Flops of the one-pass forward: cost analysis counts a lax.map body only once.
-        one_pass = jax.jit(lambda v, x: nets.apply(v, x, config=mc)[0]).lower(variables, p)
-        out[f"{b}/{chunk or b}"] = (b / s, flops_of(one_pass.compile()) / b)
+        out[f"{b}/{chunk or b}"] = (b / s, flops)
     return out
 
 
@@ -225,8 +228,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--infer-batches", default="8,16,64,64/8,256/8",
-                    help="inference layouts: B (one pass) or B/C (nets.apply chunk_size=C, "
-                         "the layout predict uses is 64/8)")
+                    help="inference layouts: B (one pass) or B/C (nets.apply chunk_size=C); "
+                         "predict uses 64/8 for networks 512 wide or more, else 64")
     ap.add_argument("--matmul-n", type=int, default=4096)
     ap.add_argument("--cloud-points", type=int, default=100_000)
     ap.add_argument("--predict-points", type=int, default=20_000,
