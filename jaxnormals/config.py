@@ -70,6 +70,18 @@ class ModelConfig:
         return len(self.scales)
 
 
+# ModelConfig fields that change how the network is computed, not its parameters: runs that
+# differ only in these hold interchangeable weights (resume, --init-from).
+COMPUTE_ONLY_FIELDS = ("dtype", "fused_pooling")
+
+
+def same_parameters(a: ModelConfig, b: ModelConfig) -> bool:
+    """True when `a` and `b` describe the same parameter tree and function: equal in every
+    field but COMPUTE_ONLY_FIELDS (so a run trained with ``fused_pooling=False`` or in
+    bfloat16 can be resumed or fine-tuned with the defaults)."""
+    return dataclasses.replace(b, **{f: getattr(a, f) for f in COMPUTE_ONLY_FIELDS}) == a
+
+
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     """Where patches come from."""

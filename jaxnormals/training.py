@@ -29,7 +29,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from jaxnormals import checkpoints, nets
-from jaxnormals.config import Config, thetas_of, validate
+from jaxnormals.config import Config, same_parameters, thetas_of, validate
 from jaxnormals.datasets import pcpnet
 from jaxnormals.errors import CheckpointError, ConfigError, JaxNormalsError
 from jaxnormals.inference import Model, predict_cloud
@@ -206,7 +206,7 @@ def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) 
     scales = config.model.scales
     if len(runs) == 1 and len(scales) > 1:
         run_config = checkpoints.read_run_config(runs[0])
-        if run_config.model != config.model:
+        if not same_parameters(run_config.model, config.model):
             raise ConfigError(f"--init-from {runs[0]}: one run initialises a {len(scales)}-scale "
                               f"model only when its model (scales {run_config.model.scales}, "
                               f"widths, options) equals this config's; compare "
@@ -220,7 +220,7 @@ def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) 
             raise ConfigError(f"--init-from {run} was trained at scales {rm.scales}, but scale "
                               f"{scale} needs a single-scale run at exactly that scale")
         same = dataclasses.replace(config.model, scales=rm.scales)
-        if rm != same:
+        if not same_parameters(rm, same):
             raise ConfigError(f"--init-from {run}: its model widths/options differ from this "
                               f"config's (compare {run}/config.json)")
         like = jax.eval_shape(lambda rm=rm: nets.init(jax.random.key(0), rm))
@@ -263,7 +263,7 @@ def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bo
                           f"continue it, or choose another --workdir")
     if resume and paths["config"].is_file():
         saved = checkpoints.read_run_config(workdir)
-        if saved.model != config.model:
+        if not same_parameters(saved.model, config.model):
             raise ConfigError(f"--resume: the model in {paths['config']} differs from this "
                               f"config; resume with the same config")
 

@@ -80,6 +80,14 @@ def test_multiscale_from_single_scale_runs(tiny_data, tmp_path):
                                      "train.init_from": str(tmp_path / "multi")})
     tuned = training._init_from_runs(tune, tune.train.init_from, fresh.variables)
     chex.assert_trees_all_equal(tuned, model.variables)
+    # How the function is computed (fused pooling, bfloat16 matmuls) does not block it ...
+    textbook = tiny_config(tiny_data, **{"model.scales": "0.03,0.05", "model.dtype": "bfloat16",
+                                         "model.fused_pooling": "false",
+                                         "train.init_from": str(tmp_path / "multi")})
+    chex.assert_trees_all_equal(
+        training._init_from_runs(textbook, textbook.train.init_from, fresh.variables),
+        model.variables)
+    # ... a different parameter tree does.
     wider = tiny_config(tiny_data, **{"model.scales": "0.03,0.05", "model.head_widths": "8",
                                       "train.init_from": str(tmp_path / "multi")})
     with pytest.raises(ConfigError, match="equals this config's"):
