@@ -13,7 +13,7 @@ from scipy.spatial import ConvexHull
 
 from jaxnormals.datasets import builtin, pcpnet, shapes
 from jaxnormals.datasets.__main__ import main as cli_main
-from jaxnormals.datasets.meshes import convert_meshes, load_mesh, merge_datasets
+from jaxnormals.datasets.meshes import convert_meshes, crop_mesh, load_mesh, merge_datasets
 from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.io import read_pcpnet_cloud, read_shape_list
 
@@ -438,6 +438,38 @@ def test_convert_meshes_and_merge(tmp_path, small_builtin):
                      + read_shape_list(out / pcpnet.TRAINING_LIST))
     clouds = pcpnet.load_split(merged, pcpnet.TEST_ALL_LIST)
     assert len(clouds) == 6 * (len(shapes.TEST_SHAPES) + 1)
+
+
+def test_crops_are_pieces_of_the_training_meshes(tmp_path):
+    src = tmp_path / "meshes"
+    src.mkdir()
+    trimesh.creation.icosphere(subdivisions=4).export(src / "ball.ply")
+    trimesh.creation.box().export(src / "cube.ply")
+    mesh = load_mesh(src / "ball.ply")
+    piece = crop_mesh(mesh, np.random.default_rng(0), size=0.5)
+    inside = np.abs(piece.triangles_center - piece.triangles_center.mean(0)) <= 0.5
+    assert inside.all() and 0.05 * mesh.area <= piece.area < 0.5 * mesh.area
+    with pytest.raises(InputError, match="crop"):  # a 0.1 cube holds 1 of the 12 triangles
+        crop_mesh(load_mesh(src / "cube.ply"), np.random.default_rng(0), size=0.1,
+                  min_area_fraction=0.2)
+    out = convert_meshes([src / "ball.ply"], tmp_path / "ds", split={"ball": "train"},
+                         num_points=2000, num_pidx=50, crops=2, progress=False)
+    train = read_shape_list(out / pcpnet.TRAINING_LIST)
+    assert train == [f"ball{c}100k{s}" for c in ("", "_crop0", "_crop1")
+                     for s in pcpnet.NOISE_SUFFIXES]
+    crop = read_pcpnet_cloud(out, "ball_crop0100k", require_normals=True)
+    # A spherical cap renormalised to a unit box: points still on a sphere (through its
+    # centre of curvature), now of radius > 0.5, with the normals radial.
+    lstsq = np.linalg.lstsq(np.c_[2 * crop.points, np.ones(len(crop.points))],
+                            np.sum(crop.points ** 2, 1), rcond=None)[0]
+    centre, radius = lstsq[:3], np.sqrt(lstsq[3] + lstsq[:3] @ lstsq[:3])
+    assert radius > 0.6 and np.ptp(crop.points, axis=0).max() == pytest.approx(1.0)
+    np.testing.assert_allclose(np.linalg.norm(crop.points - centre, axis=1), radius, rtol=0.02)
+    radial = (crop.points - centre) / radius
+    assert np.abs(np.sum(radial * crop.normals, axis=1)).min() > 0.99
+    with pytest.raises(ConfigError, match="crop_size"):
+        convert_meshes([src / "ball.ply"], tmp_path / "bad", split={"ball": "train"}, crops=1,
+                       crop_size=0.0)
 
 
 def test_mesh_errors(tmp_path):

@@ -25,6 +25,11 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--test", nargs="*", default=None,
                    help="mesh stems for the test split (all others train) instead of the default")
     m.add_argument("--validation", nargs="*", default=(), help="stems for validation (with --test)")
+    m.add_argument("--crops", type=int, default=0,
+                   help="also this many cropped pieces of each training mesh (finer detail "
+                        "relative to the patch radius; see crop_mesh)")
+    m.add_argument("--crop-size", type=float, default=0.5,
+                   help="the pieces' cube side, a fraction of the mesh's largest side")
     for p in (b, m):
         p.add_argument("--num-points", type=int, default=100_000, help="points per cloud")
         p.add_argument("--num-pidx", type=int, default=5000, help="evaluated indices per cloud")
@@ -53,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
                 split.update({s: "validation" for s in args.validation})
                 split.update({s: "test" for s in args.test})
             out = convert_meshes(paths, args.out, split=split, seed=args.seed,
-                                 num_points=args.num_points, num_pidx=args.num_pidx)
+                                 num_points=args.num_points, num_pidx=args.num_pidx,
+                                 crops=args.crops, crop_size=args.crop_size)
         else:
             out = merge_datasets(args.out, *args.sources, link=not args.copy)
     except JaxNormalsError as exc:

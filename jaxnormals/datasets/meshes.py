@@ -73,14 +73,36 @@ def _draw_mesh(mesh: trimesh.Trimesh):
     return draw
 
 
+def crop_mesh(mesh: trimesh.Trimesh, rng: np.random.Generator, *, size: float = 0.5,
+              min_area_fraction: float = 0.05, tries: int = 50) -> trimesh.Trimesh:
+    """A piece of `mesh` for training at finer relative detail: the faces whose centroids lie in
+    an axis-aligned cube of side `size` (in `mesh`'s units; load_mesh's unit box) centred on an
+    area-uniform random surface point. Once normalised like any cloud, the piece's features are
+    about 1/size times larger relative to its bounding box (and to the patch radii).
+
+    Raises:
+      InputError: no cube out of `tries` keeps `min_area_fraction` of the mesh's area.
+    """
+    centroids = mesh.triangles_center
+    for _ in range(tries):
+        centre = trimesh.sample.sample_surface(mesh, 1, seed=rng)[0][0]
+        keep = np.all(np.abs(centroids - centre) <= size / 2, axis=1)
+        if mesh.area_faces[keep].sum() >= min_area_fraction * mesh.area:
+            return trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces[keep], process=False)
+    raise InputError(f"no {size}-wide crop out of {tries} keeps {min_area_fraction:.0%} of the "
+                     f"mesh's area (the mesh's faces are too large for cropping)")
+
+
 def convert_meshes(mesh_paths: Iterable[str | os.PathLike], out_dir: str | os.PathLike, *,
                    split: Mapping[str, str] | None = None, seed: int = 0,
-                   num_points: int = 100_000, num_pidx: int = 5000,
-                   progress: bool = True) -> Path:
+                   num_points: int = 100_000, num_pidx: int = 5000, crops: int = 0,
+                   crop_size: float = 0.5, progress: bool = True) -> Path:
     """Writes a PCPNet-layout dataset sampled from meshes.
 
     Each mesh ``<stem>.<ext>`` becomes clouds ``<stem>100k<suffix>``: the four noise levels for
     every split, plus the two density variants for test meshes; the list files follow PCPNet.
+    With `crops`, each training mesh also gives that many pieces (crop_mesh), clouds
+    ``<stem>_crop<i>100k<suffix>`` in the training list, each normalised as a whole cloud.
 
     Args:
       mesh_paths: obj/ply/off/stl files.
@@ -90,6 +112,8 @@ def convert_meshes(mesh_paths: Iterable[str | os.PathLike], out_dir: str | os.Pa
       seed: random seed (each mesh gets its own stream from its position and seed).
       num_points: points per cloud N.
       num_pidx: evaluated indices per cloud.
+      crops: pieces per training mesh (0: none).
+      crop_size: the pieces' cube side, as a fraction of the mesh's largest side.
       progress: show a tqdm bar.
 
     Returns:
@@ -109,6 +133,8 @@ def convert_meshes(mesh_paths: Iterable[str | os.PathLike], out_dir: str | os.Pa
         if split.get(stem) not in SPLITS:
             raise ConfigError(f"mesh {stem!r} has split {split.get(stem)!r}; give it one of "
                               f"{SPLITS} in `split`")
+    if crops < 0 or not 0 < crop_size <= 1:
+        raise ConfigError(f"crops must be >= 0 and crop_size in (0, 1], got {crops}, {crop_size}")
     if any(" " in s for s in stems):
         raise ConfigError(f"mesh file stems may not contain spaces: {stems}")
     out = Path(out_dir)
@@ -118,12 +144,23 @@ def convert_meshes(mesh_paths: Iterable[str | os.PathLike], out_dir: str | os.Pa
     for k, path in enumerate(tqdm(paths, desc="meshes", disable=not progress)):
         which = split[path.stem]
         rng = np.random.default_rng([seed, k])
+        mesh = load_mesh(path)
         written[which].append(write_variants(
-            out, path.stem + pcpnet.SIZE_TAG, _draw_mesh(load_mesh(path)), rng,
+            out, path.stem + pcpnet.SIZE_TAG, _draw_mesh(mesh), rng,
             num_points=num_points, num_pidx=num_pidx, density=which == "test"))
+        for i in range(crops if which == "train" else 0):
+            try:
+                piece = crop_mesh(mesh, np.random.default_rng([seed, k, 1 + i]), size=crop_size)
+            except InputError as exc:
+                raise InputError(exc.problem, path=path) from None
+            written["train"].append(write_variants(
+                out, f"{path.stem}_crop{i}{pcpnet.SIZE_TAG}", _draw_mesh(piece),
+                np.random.default_rng([seed, k, 1 + i, 1]), num_points=num_points,
+                num_pidx=num_pidx, density=False))
     write_lists(out, written["train"], written["validation"], written["test"])
     write_marker(out, {"kind": "meshes", "seed": seed, "num_points": num_points,
-                       "num_pidx": num_pidx, "meshes": sorted(stems),
+                       "num_pidx": num_pidx, "meshes": sorted(stems), "crops": crops,
+                       "crop_size": crop_size,
                        "seconds": round(time.perf_counter() - start, 2)})
     return out
 
