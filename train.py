@@ -35,7 +35,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--init-from", help="comma-separated single-scale run folders, one per "
-                   "scale; or one run at all of --scales, to fine-tune it")
+                   "scale; or one run with as many scales, to fine-tune it (at its radii "
+                   "or at new ones)")
     p.add_argument("--resume", action="store_true", help="continue the run in --workdir")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override any config field (repeatable)")

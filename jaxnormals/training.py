@@ -201,16 +201,21 @@ def validation_rmse(model: Model, clouds, *, points_per_cloud: int, seed: int = 
 
 def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) -> dict[str, Any]:
     """Initial variables from earlier runs: one single-scale run per scale (stacked into the
-    multi-scale model, the gate fresh), or one run already at all of config's scales
-    (fine-tuning, e.g. from the shipped weights: every variable restored)."""
+    multi-scale model, the gate fresh), or one run with as many scales (fine-tuning, e.g.
+    from the shipped weights: every variable restored). The scales of that one run may
+    differ from config's: patches are in radius units, so subnetwork s trained at radius
+    r_s starts fine-tuning at config's r_s (the parameter tree does not depend on radii)."""
     scales = config.model.scales
     if len(runs) == 1 and len(scales) > 1:
         run_config = checkpoints.read_run_config(runs[0])
-        if not same_parameters(run_config.model, config.model):
+        rm = run_config.model
+        same = dataclasses.replace(config.model, scales=rm.scales)
+        if rm.num_scales != len(scales) or not same_parameters(rm, same):
             raise ConfigError(f"--init-from {runs[0]}: one run initialises a {len(scales)}-scale "
-                              f"model only when its model (scales {run_config.model.scales}, "
-                              f"widths, options) equals this config's; compare "
-                              f"{runs[0]}/config.json, or give one single-scale run per scale")
+                              f"model only when it has {len(scales)} scales (it has "
+                              f"{rm.scales}) and its widths and options equal this config's; "
+                              f"compare {runs[0]}/config.json, or give one single-scale run "
+                              f"per scale")
         return checkpoints.restore_variables(runs[0], fresh)[0]
     singles = []
     for scale, run in zip(scales, runs, strict=True):

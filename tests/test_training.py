@@ -87,10 +87,21 @@ def test_multiscale_from_single_scale_runs(tiny_data, tmp_path):
     chex.assert_trees_all_equal(
         training._init_from_runs(textbook, textbook.train.init_from, fresh.variables),
         model.variables)
-    # ... a different parameter tree does.
+    # ... nor do other radii with as many scales (subnetwork s starts at the new r_s) ...
+    radii = tiny_config(tiny_data, **{"model.scales": "0.025,0.04",
+                                      "train.init_from": str(tmp_path / "multi")})
+    chex.assert_trees_all_equal(
+        training._init_from_runs(radii, radii.train.init_from, fresh.variables),
+        model.variables)
+    # ... but another number of scales, or a different parameter tree, does.
+    three = tiny_config(tiny_data, **{"model.scales": "0.02,0.03,0.05",
+                                      "train.init_from": str(tmp_path / "multi")})
+    fresh3 = training.create_train_state(three, jax.random.key(0))
+    with pytest.raises(ConfigError, match="only when it has 3 scales"):
+        training._init_from_runs(three, three.train.init_from, fresh3.variables)
     wider = tiny_config(tiny_data, **{"model.scales": "0.03,0.05", "model.head_widths": "8",
                                       "train.init_from": str(tmp_path / "multi")})
-    with pytest.raises(ConfigError, match="equals this config's"):
+    with pytest.raises(ConfigError, match="equal this config's"):
         training._init_from_runs(wider, wider.train.init_from, fresh.variables)
 
 
