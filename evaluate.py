@@ -4,6 +4,7 @@
     python evaluate.py --ckpt runs/A --ckpt runs/B --out results/ab  # side by side
     python evaluate.py --data pcpnet/ --testset testset_all.txt --ckpt runs/A
     python evaluate.py --baselines-only                              # PCA and jet only
+    python evaluate.py --ckpt runs/A --radii 0.03,0.04 --testset validationset_whitenoise.txt
 
 Baselines: ``--baselines pca,jet`` is the default whether or not checkpoints are given (they
 are cheap at the .pidx points and belong beside the model in the table); ``--baselines none``
@@ -15,6 +16,7 @@ skips them. Without ``--ckpt`` only the baselines run. Each baseline is swept ov
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -33,6 +35,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--testset", default="testset_all.txt", metavar="LIST",
                    help="list file inside --data naming the test clouds")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder")
+    p.add_argument("--radii", default=None, metavar="R,R,...",
+                   help="run every --ckpt at these patch radii (one per scale, fractions of "
+                        "the bounding-box diagonal) instead of its trained ones: a diagnostic")
     p.add_argument("--all-points", action="store_true",
                    help="evaluate every point instead of the .pidx points")
     p.add_argument("--baselines", default="pca,jet",
@@ -58,6 +63,13 @@ def _csv_ints(text: str, flag: str) -> tuple[int, ...]:
         raise ConfigError(f"{flag} expects comma-separated integers, got {text!r}") from None
 
 
+def _csv_floats(text: str, flag: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise ConfigError(f"{flag} expects comma-separated numbers, got {text!r}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     """Runs the evaluation described by parsed arguments; returns the exit code."""
     from jaxnormals import baselines, evaluation, metrics
@@ -67,14 +79,17 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--baselines-only cannot be combined with --ckpt")
     kinds = [] if args.baselines.strip().lower() == "none" else \
         [b for b in args.baselines.split(",") if b.strip()]
+    if args.radii is not None and not args.ckpt:
+        raise ConfigError("--radii applies to checkpoints: give --ckpt RUN")
     if not args.ckpt and not kinds:
         raise ConfigError("nothing to evaluate: give --ckpt RUN or some --baselines")
     k_sweep = baselines.DEFAULT_K_SWEEP if args.k_sweep is None else \
         _csv_ints(args.k_sweep, "--k-sweep")
     methods = []
     if args.ckpt:
-        from jaxnormals.inference import load_model
+        from jaxnormals.inference import at_radii, load_model
 
+        radii = None if args.radii is None else _csv_floats(args.radii, "--radii")
         names: dict[str, int] = {}
         for path in args.ckpt:
             if path == "default":  # the weights shipped inside the package
@@ -84,6 +99,9 @@ def run(args: argparse.Namespace) -> int:
                 name = "jaxnormals (shipped)"
             else:
                 model = load_model(path)
+                name = model.name
+            if radii is not None:  # the same networks at other radii, named name@r1,r2
+                model = at_radii(dataclasses.replace(model, name=name), radii)
                 name = model.name
             names[name] = names.get(name, 0) + 1
             if names[name] > 1:

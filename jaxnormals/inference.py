@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import jax
@@ -39,6 +39,30 @@ class Model:
 def random_model(config: Config, *, seed: int = 0, name: str = "random") -> Model:
     """An untrained model (for tests and benchmarks)."""
     return Model(config, nets.init(jax.random.key(seed), config.model), name)
+
+
+def at_radii(model: Model, scales: Sequence[float]) -> Model:
+    """The same networks run at other patch radii, a diagnostic: patches are in radius units,
+    so subnetwork s can run at any radius; which radii suit a trained model can be measured
+    (``evaluate.py --radii``) and then trained at (``train.py --init-from``).
+
+    Args:
+      model: a loaded model.
+      scales: one radius per subnetwork, as fractions of the bounding-box diagonal.
+    Returns:
+      A Model with the same variables, config.model.scales replaced, named ``name@r1,r2``.
+    Raises:
+      InputError: not one radius per subnetwork, or a radius that is not finite and > 0.
+    """
+    radii = tuple(float(s) for s in scales)
+    if len(radii) != len(model.scales):
+        raise InputError(f"model {model.name!r} has {len(model.scales)} scales "
+                         f"{model.scales}; got {len(radii)} radii {radii}")
+    if not all(np.isfinite(r) and r > 0 for r in radii):
+        raise InputError(f"radii must be finite and > 0, got {radii}")
+    config = dataclasses.replace(
+        model.config, model=dataclasses.replace(model.config.model, scales=radii))
+    return Model(config, model.variables, f"{model.name}@{','.join(f'{r:g}' for r in radii)}")
 
 
 def load_model(path: str | os.PathLike, *, which: str = "best") -> Model:

@@ -321,3 +321,46 @@ def test_plots_are_small_and_subsampled(tmp_path):
         plots.plot_scale_selection(pts[:5], np.array([0, 1, 2, 3, 0]), tmp_path / "x.png",
                                    scales=(0.01, 0.03), title="t")
     assert metrics.AVERAGE == "Average"
+
+
+def test_radii_runs_the_same_networks_at_other_radii(data_copy, tmp_path, capsys):
+    from jaxnormals.config import Config
+    from jaxnormals.inference import at_radii, load_model, predict_cloud, random_model
+    from jaxnormals.io import read_pcpnet_cloud
+    from jaxnormals.predict import export_model
+    from tests.conftest import tiny_model_config
+
+    model = random_model(Config(model=tiny_model_config(scales=(0.03, 0.08), num_points=32)),
+                         seed=0, name="tiny-ms")
+    export_model(model, tmp_path / "tiny-ms")
+    names = read_shape_list(data_copy / "mini.txt")[:2]
+    write_shape_list(data_copy / "two.txt", names)
+    out = tmp_path / "out"
+    rc = evaluate.main(["--ckpt", str(tmp_path / "tiny-ms"), "--radii", "0.02,0.05",
+                        "--data", str(data_copy), "--testset", "two.txt", "--baselines", "none",
+                        "--no-plots", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    doc = json.loads((out / "details.json").read_text())
+    assert list(doc["methods"]) == ["tiny-ms@0.02,0.05"]
+    assert doc["scale_selection"]["tiny-ms@0.02,0.05"]["scales"] == [0.02, 0.05]
+    # The errors are those of the loaded variables run at the new radii (not the trained ones).
+    moved = at_radii(load_model(tmp_path / "tiny-ms"), (0.02, 0.05))
+    assert moved.scales == (0.02, 0.05) and moved.variables is not None
+    cloud = read_pcpnet_cloud(data_copy, names[0])
+    got = {}
+    for m in (moved, model):
+        pred = predict_cloud(m, cloud.points, cloud.pidx, batch_size=64, seed=0)
+        got[m.scales] = metrics.rmse_deg(pred.normals, cloud.normals[cloud.pidx])
+    per_cloud = json.loads((out / "per_cloud" / "tiny-ms_0.02_0.05" / f"{names[0]}.json")
+                           .read_text())
+    assert per_cloud["rmse"] == pytest.approx(got[(0.02, 0.05)], abs=1e-3)
+    assert got[(0.02, 0.05)] != pytest.approx(got[(0.03, 0.08)], abs=1e-3)
+    # One radius per subnetwork, and only with a checkpoint.
+    assert evaluate.main(["--ckpt", str(tmp_path / "tiny-ms"), "--radii", "0.02",
+                          "--data", str(data_copy), "--testset", "two.txt",
+                          "--no-progress"]) == 2
+    assert "has 2 scales" in capsys.readouterr().err
+    assert evaluate.main(["--radii", "0.02", "--no-progress"]) == 2
+    assert "--radii applies to checkpoints" in capsys.readouterr().err
+    with pytest.raises(InputError, match="finite and > 0"):
+        at_radii(model, (0.02, -1.0))
