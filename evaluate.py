@@ -56,18 +56,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def _csv_ints(text: str, flag: str) -> tuple[int, ...]:
+def _csv(text: str, flag: str, cast: type = int) -> tuple:
+    """``"1,2"`` -> ``(1, 2)`` with `cast` per item; a ConfigError naming `flag` otherwise."""
     try:
-        return tuple(int(t) for t in text.split(",") if t.strip())
+        return tuple(cast(t) for t in text.split(",") if t.strip())
     except ValueError:
-        raise ConfigError(f"{flag} expects comma-separated integers, got {text!r}") from None
-
-
-def _csv_floats(text: str, flag: str) -> tuple[float, ...]:
-    try:
-        return tuple(float(t) for t in text.split(",") if t.strip())
-    except ValueError:
-        raise ConfigError(f"{flag} expects comma-separated numbers, got {text!r}") from None
+        kind = "integers" if cast is int else "numbers"
+        raise ConfigError(f"{flag} expects comma-separated {kind}, got {text!r}") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -84,12 +79,12 @@ def run(args: argparse.Namespace) -> int:
     if not args.ckpt and not kinds:
         raise ConfigError("nothing to evaluate: give --ckpt RUN or some --baselines")
     k_sweep = baselines.DEFAULT_K_SWEEP if args.k_sweep is None else \
-        _csv_ints(args.k_sweep, "--k-sweep")
+        _csv(args.k_sweep, "--k-sweep")
     methods = []
     if args.ckpt:
         from jaxnormals.inference import at_radii, load_model
 
-        radii = None if args.radii is None else _csv_floats(args.radii, "--radii")
+        radii = None if args.radii is None else _csv(args.radii, "--radii", float)
         names: dict[str, int] = {}
         for path in args.ckpt:
             if path == "default":  # the weights shipped inside the package
