@@ -77,8 +77,8 @@ COMPUTE_ONLY_FIELDS = ("dtype", "fused_pooling")
 
 def same_parameters(a: ModelConfig, b: ModelConfig) -> bool:
     """True when `a` and `b` describe the same parameter tree and the same function up to
-    rounding: equal in every field but COMPUTE_ONLY_FIELDS (so a run trained with ``fused_pooling=False`` or in
-    bfloat16 can be resumed or fine-tuned with the defaults)."""
+    rounding: equal in every field but COMPUTE_ONLY_FIELDS (so a run trained with
+    ``fused_pooling=False`` or in bfloat16 can be resumed or fine-tuned with the defaults)."""
     return dataclasses.replace(b, **{f: getattr(a, f) for f in COMPUTE_ONLY_FIELDS}) == a
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from jaxnormals import baselines, checkpoints, nets
-from jaxnormals.config import Config, thetas_of
+from jaxnormals.config import Config, thetas_of, validate
 from jaxnormals.errors import InputError
 from jaxnormals.sampling import PatchSampler, prefetch
 
@@ -52,16 +52,15 @@ def at_radii(model: Model, scales: Sequence[float]) -> Model:
     Returns:
       A Model with the same variables, config.model.scales replaced, named ``name@r1,r2``.
     Raises:
-      InputError: not one radius per subnetwork, or a radius that is not finite and > 0.
+      InputError: not one radius per subnetwork.
+      ConfigError: radii that `config.validate` refuses (outside (0, 1), duplicates).
     """
     radii = tuple(float(s) for s in scales)
     if len(radii) != len(model.scales):
         raise InputError(f"model {model.name!r} has {len(model.scales)} scales "
                          f"{model.scales}; got {len(radii)} radii {radii}")
-    if not all(np.isfinite(r) and r > 0 for r in radii):
-        raise InputError(f"radii must be finite and > 0, got {radii}")
-    config = dataclasses.replace(
-        model.config, model=dataclasses.replace(model.config.model, scales=radii))
+    config = validate(dataclasses.replace(
+        model.config, model=dataclasses.replace(model.config.model, scales=radii)))
     return Model(config, model.variables, f"{model.name}@{','.join(f'{r:g}' for r in radii)}")
 
 

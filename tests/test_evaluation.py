@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from jaxnormals import evaluation, metrics
 from jaxnormals.datasets import TEST_CATEGORIES, generate_builtin
-from jaxnormals.errors import InputError
+from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.evaluation import Method, MethodOutput
 from jaxnormals.io import PointCloud, read_shape_list, write_pcpnet_cloud, write_shape_list
 
@@ -362,5 +362,5 @@ def test_radii_runs_the_same_networks_at_other_radii(data_copy, tmp_path, capsys
     assert "has 2 scales" in capsys.readouterr().err
     assert evaluate.main(["--radii", "0.02", "--no-progress"]) == 2
     assert "--radii applies to checkpoints" in capsys.readouterr().err
-    with pytest.raises(InputError, match="finite and > 0"):
+    with pytest.raises(ConfigError, match=r"-1.0 is not in \(0, 1\)"):
         at_radii(model, (0.02, -1.0))
