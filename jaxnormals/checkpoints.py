@@ -14,8 +14,12 @@ process killed mid-save leaves the previous checkpoint intact and restorable.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
+import shutil
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -101,21 +105,49 @@ def save(mgr: ocp.CheckpointManager, step: int, items: dict[str, Any],
 
     Raises:
       CheckpointError: the folder cannot be written (disk full, read-only); the previous
-        checkpoint is left intact.
+        checkpoint is left intact and the failed save's temporary folder is removed.
     """
     args = {name: ocp.args.StandardSave(tree) for name, tree in items.items()}
+    threads_before = set(threading.enumerate())
     try:
         if step in mgr.all_steps():
             mgr.delete(step)
         mgr.save(step, args=ocp.args.Composite(meta=ocp.args.JsonSave(meta), **args))
         mgr.wait_until_finished()
     except OSError as e:
-        with contextlib.suppress(Exception):  # let orbax's writer threads finish first
-            mgr.wait_until_finished()
+        _clean_up_failed_save(mgr, step, threads_before)
         raise CheckpointError(
             f"cannot write checkpoint {mgr.directory}/{step}: {e.strerror or e} (disk full or "
             f"read-only run folder?); the previous checkpoint ({mgr.latest_step()}) is "
             f"intact") from e
+
+
+def _clean_up_failed_save(mgr: ocp.CheckpointManager, step: int,
+                          threads_before: set[threading.Thread], timeout_s: float = 30.0) -> None:
+    """Waits for the writer threads of a failed save, then deletes its temporary folder.
+
+    When one item of a save fails, orbax raises at once but its other writers go on filling
+    ``STEP.orbax-checkpoint-tmp`` for a while; a later save or cleanup deleting that folder
+    would race them ("Directory not empty").
+    """
+    deadline = time.monotonic() + timeout_s
+    with contextlib.suppress(Exception):
+        mgr.wait_until_finished()
+    for thread in set(threading.enumerate()) - threads_before:
+        # orbax's per-save writers (_SignalingThread); its long-lived asyncio pool is not one.
+        if type(thread).__name__ == "_SignalingThread":
+            thread.join(max(0.0, deadline - time.monotonic()))
+    for tmp in Path(mgr.directory).glob(f"{step}.orbax-checkpoint-tmp*"):
+        while True:
+            try:
+                shutil.rmtree(tmp)
+                break
+            except FileNotFoundError:
+                break
+            except OSError as e:  # a read-only folder stays as it is; a busy one is retried
+                if e.errno != errno.ENOTEMPTY or time.monotonic() > deadline:
+                    break
+                time.sleep(0.05)
 
 
 def restore(mgr: ocp.CheckpointManager, likes: dict[str, Any], *, step: int | None = None

@@ -288,12 +288,13 @@ def test_failed_save_leaves_the_previous_checkpoint_intact(tmp_path, monkeypatch
     items, meta = checkpoints.restore(fresh, {"variables": first})
     chex.assert_trees_all_equal(items["variables"], first)
     assert meta["step"] == 1
-    # Once the disk has room again, the next save works and restores. (Not the same step
-    # at once: orbax's writer threads of the failed save may still be in its tmp folder.)
+    # The failed save's writers have finished and its temporary folder is gone ...
+    assert not list((tmp_path / "last").glob("2.orbax-checkpoint-tmp*"))
+    # ... so once the disk has room again, saving the same step works and restores.
     second = {"w": first["w"] + 1}
-    checkpoints.save(fresh, 3, {"variables": second}, {"step": 3})
+    checkpoints.save(fresh, 2, {"variables": second}, {"step": 2})
     again = checkpoints.manager(tmp_path / "last", max_to_keep=2)
-    assert again.latest_step() == 3
+    assert again.latest_step() == 2
     chex.assert_trees_all_equal(checkpoints.restore(again, {"variables": first})[0]["variables"],
                                 second)
 
