@@ -308,7 +308,8 @@ def read_categories(data_dir: str | os.PathLike, clouds: Sequence[str]) -> dict[
 
     Each of ``pcpnet.TEST_CATEGORIES`` whose list file exists in `data_dir` contributes its
     clouds that are among `clouds`; a category with none is left out. When no category
-    list exists at all, every cloud forms one category ``"All"``.
+    list exists, or none holds an evaluated cloud (a validation list, say), every cloud
+    forms one category ``"All"``.
 
     Args:
       data_dir: the PCPNet-layout folder.
@@ -329,7 +330,7 @@ def read_categories(data_dir: str | os.PathLike, clouds: Sequence[str]) -> dict[
         chosen = [n for n in names if n in wanted]
         if chosen:
             out[cat] = chosen
-    if not present:
+    if not out:
         out["All"] = list(clouds)
     return out
 

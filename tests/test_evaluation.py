@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from jaxnormals import evaluation, metrics
 from jaxnormals.datasets import TEST_CATEGORIES, generate_builtin
+from jaxnormals.datasets.pcpnet import VALIDATION_LIST
 from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.evaluation import Method, MethodOutput
 from jaxnormals.io import PointCloud, read_shape_list, write_pcpnet_cloud, write_shape_list
@@ -125,6 +126,17 @@ def test_categories_follow_the_list_files(data_copy, tmp_path):
     assert any("High" in n and "Stripes" in n for n in res.notes)
     doc = json.loads((tmp_path / "out" / "results.json").read_text())
     assert list(doc["methods"]["fake"]) == [*present, "Average"]
+
+
+def test_a_list_outside_every_category_is_one_all_row(dataset, tmp_path):
+    # The validation clouds are in no test category list: the table still scores them.
+    res = evaluation.evaluate_methods(dataset, VALIDATION_LIST, [_angle_method(_angle_for)],
+                                      out_dir=tmp_path / "out", plots=False, progress=False)
+    names = read_shape_list(dataset / VALIDATION_LIST)
+    assert res.categories == {"All": names}
+    assert res.table["fake"]["All"] == pytest.approx(np.mean([_angle_for(n) for n in names]),
+                                                     abs=1e-4)
+    assert not any("no category" in n for n in res.notes)
 
 
 def test_results_json_and_md_format(dataset, tmp_path):
