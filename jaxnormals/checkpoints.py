@@ -25,6 +25,7 @@ from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
+from orbax.checkpoint.path import step as ocp_step
 
 from jaxnormals import config as config_lib
 from jaxnormals.errors import CheckpointError, ConfigError
@@ -137,7 +138,7 @@ def _clean_up_failed_save(mgr: ocp.CheckpointManager, step: int,
         # orbax's per-save writers (_SignalingThread); its long-lived asyncio pool is not one.
         if type(thread).__name__ == "_SignalingThread":
             thread.join(max(0.0, deadline - time.monotonic()))
-    for tmp in Path(mgr.directory).glob(f"{step}.orbax-checkpoint-tmp*"):
+    for tmp in Path(mgr.directory).glob(f"{step}{ocp_step.TMP_DIR_SUFFIX}*"):
         while True:
             try:
                 shutil.rmtree(tmp)
