@@ -3,6 +3,7 @@
     jaxnormals predict scan.ply -o scan_normals.ply             # shipped weights
     jaxnormals predict scan.xyz -o out.xyz --ckpt runs/cpu --orient
     jaxnormals predict scan.npy -o out.npy --viewpoint 0,0,10
+    jaxnormals export runs/a runs/b -o runs/soup                # weight average of runs
 
 Every expected failure (bad input file, unwritable output, missing model, mismatched
 scales) prints ``error: ...`` to stderr and exits with status 2, without a traceback;
@@ -16,7 +17,7 @@ import os
 import sys
 from collections.abc import Sequence
 
-from jaxnormals.errors import JaxNormalsError
+from jaxnormals.errors import InputError, JaxNormalsError
 
 __all__ = ["build_parser", "main"]
 
@@ -94,7 +95,32 @@ def build_parser() -> argparse.ArgumentParser:
                    help="neighbours of the --orient graph")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    e = sub.add_parser(
+        "export", help="write a run's weights (or several runs' average) as a model folder",
+        description="Writes the variables of a training run, without optimizer state, as a "
+                    "folder that --ckpt, evaluate.py and load_model read. With several runs "
+                    "of one architecture (fine-tuned from one another), writes their uniform "
+                    "weight average (a model soup).")
+    e.add_argument("runs", nargs="+", metavar="RUN", help="run or model folders")
+    e.add_argument("-o", "--output", required=True, metavar="DIR",
+                   help="the folder to write (an earlier export there is replaced)")
+    e.add_argument("--which", choices=("best", "last"), default="best",
+                   help="each run's best-validation checkpoint (default) or its last")
     return parser
+
+
+def _export(args: argparse.Namespace) -> None:
+    from jaxnormals import inference, predict  # imports JAX: only when needed
+
+    out = os.path.realpath(args.output)
+    if any(os.path.realpath(r) == out for r in args.runs):
+        raise InputError("the output folder is one of the runs read; name another folder",
+                         path=args.output)
+    models = [inference.load_model(r, which=args.which) for r in args.runs]
+    model = models[0] if len(models) == 1 else inference.average_models(
+        models, name=os.path.basename(os.path.normpath(args.output)))
+    out = predict.export_model(model, args.output)
+    print(f"{out}: {'average of ' if len(models) > 1 else ''}{', '.join(args.runs)}")
 
 
 def _predict(args: argparse.Namespace) -> None:
@@ -116,6 +142,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "predict":
             _predict(args)
+        elif args.command == "export":
+            _export(args)
     except JaxNormalsError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

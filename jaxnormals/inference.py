@@ -18,7 +18,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from jaxnormals import baselines, checkpoints, nets
-from jaxnormals.config import Config, thetas_of, validate
+from jaxnormals.config import Config, same_parameters, thetas_of, validate
 from jaxnormals.errors import InputError
 from jaxnormals.sampling import PatchSampler, prefetch
 
@@ -62,6 +62,38 @@ def at_radii(model: Model, scales: Sequence[float]) -> Model:
     config = validate(dataclasses.replace(
         model.config, model=dataclasses.replace(model.config.model, scales=radii)))
     return Model(config, model.variables, f"{model.name}@{','.join(f'{r:g}' for r in radii)}")
+
+
+def average_models(models: Sequence[Model], *, name: str = "average") -> Model:
+    """The uniform weight average of models of one architecture (a "model soup",
+    Wortsman et al. 2022): every parameter and BatchNorm statistic is the mean of the
+    models' values.
+
+    Meant for models fine-tuned from one another (one lineage, so one loss basin); the
+    average of unrelated models is a valid model that predicts badly. The config is the
+    last model's.
+
+    Args:
+      models: one or more models whose configs describe the same parameters
+        (`config.same_parameters`) and the same patch radii.
+      name: the result's name.
+    Raises:
+      InputError: no models, or models of other architectures or radii.
+    """
+    models = list(models)
+    if not models:
+        raise InputError("average_models needs at least one model")
+    last = models[-1]
+    for m in models[:-1]:
+        if not same_parameters(m.config.model, last.config.model) or m.scales != last.scales:
+            raise InputError(f"cannot average model {m.name!r} with {last.name!r}: their "
+                             "architectures or patch radii differ")
+
+    def mean(*leaves):
+        total = sum(np.asarray(leaf, np.float64) for leaf in leaves)
+        return (total / len(leaves)).astype(np.asarray(leaves[0]).dtype)
+
+    return Model(last.config, jax.tree.map(mean, *[m.variables for m in models]), name)
 
 
 def load_model(path: str | os.PathLike, *, which: str = "best") -> Model:

@@ -171,3 +171,25 @@ def test_python_dash_m_entry_point(tmp_path, model_dir, cloud):
                           "-o", str(tmp_path / "o.txt"), "--batch-size", "0"],
                          capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert bad.returncode == 2 and "positive integer" in bad.stderr
+
+
+def test_export_writes_one_run_or_the_average_of_several(tmp_path, model_dir, cloud, capsys):
+    from jaxnormals.inference import average_models, load_model
+
+    other = predict.export_model(random_model(load_preset(ROOT / "configs" / "tiny.py"), seed=1),
+                                 tmp_path / "other")
+    assert cli.main(["export", model_dir, "-o", str(tmp_path / "copy")]) == 0
+    assert cli.main(["export", model_dir, str(other), "-o", str(tmp_path / "soup")]) == 0
+    assert "average of" in capsys.readouterr().out
+    want = average_models([load_model(model_dir), load_model(other)])
+    for name, model in (("copy", load_model(model_dir)), ("soup", want)):
+        got = predict.predict_normals(predict.resolve_model(str(tmp_path / name)), cloud)
+        np.testing.assert_array_equal(got, predict.predict_normals(model, cloud))
+
+
+def test_export_errors_are_clear(tmp_path, model_dir, capsys):
+    assert cli.main(["export", str(tmp_path / "nope"), "-o", str(tmp_path / "x")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert cli.main(["export", model_dir, "-o", model_dir]) == 2
+    assert "one of the runs read" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

@@ -1,5 +1,6 @@
 """Whole-cloud prediction: export/load, deterministic chunking, input checks, shipped weights."""
 
+import dataclasses
 from pathlib import Path
 
 import jax
@@ -9,7 +10,7 @@ import pytest
 from jaxnormals import predict
 from jaxnormals.config import load_preset
 from jaxnormals.errors import CheckpointError, InputError
-from jaxnormals.inference import load_model, random_model
+from jaxnormals.inference import average_models, load_model, random_model
 from jaxnormals.orientation import orient_mst
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -221,3 +222,35 @@ def test_shipped_model_on_a_sphere_and_a_cube():
     small = _sphere(6_000)
     oriented = predict.estimate_normals(small, model=model, orient=True)
     assert (np.sum(oriented * small, axis=1) > 0).mean() > 0.999
+
+
+def test_average_models_is_the_leafwise_mean(tiny):
+    other = random_model(tiny.config, seed=1)
+    soup = average_models([tiny, other], name="soup")
+    assert soup.name == "soup" and soup.config == tiny.config
+    leaves = zip(jax.tree.leaves(tiny.variables), jax.tree.leaves(other.variables),
+                 jax.tree.leaves(soup.variables))
+    for a, b, m in leaves:
+        assert m.dtype == np.asarray(a).dtype
+        np.testing.assert_allclose(m, (np.asarray(a, np.float64) + b) / 2, rtol=1e-6, atol=1e-7)
+    # The two random inits differ, so the mean is a third model (zero biases aside).
+    assert any(not np.allclose(a, m) for a, m in zip(jax.tree.leaves(tiny.variables["params"]),
+                                                     jax.tree.leaves(soup.variables["params"])))
+    # The average of a model with itself predicts exactly what the model does.
+    pts = _sphere(400)
+    np.testing.assert_array_equal(predict.predict_normals(average_models([tiny, tiny]), pts),
+                                  predict.predict_normals(tiny, pts))
+
+
+def test_average_models_refuses_other_architectures_and_radii(tiny):
+    from jaxnormals.inference import at_radii
+
+    with pytest.raises(InputError, match="at least one"):
+        average_models([])
+    wider = dataclasses.replace(tiny.config, model=dataclasses.replace(
+        tiny.config.model, head_widths=(8, 4)))
+    with pytest.raises(InputError, match="architectures or patch radii differ"):
+        average_models([tiny, random_model(wider)])
+    moved = at_radii(tiny, tuple(s * 2 for s in tiny.scales))
+    with pytest.raises(InputError, match="architectures or patch radii differ"):
+        average_models([tiny, moved])
