@@ -112,8 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _export(args: argparse.Namespace) -> None:
     from jaxnormals import inference, predict  # imports JAX: only when needed
 
-    out = os.path.realpath(args.output)
-    if any(os.path.realpath(r) == out for r in args.runs):
+    target = os.path.realpath(args.output)
+    if any(os.path.realpath(r) == target for r in args.runs):
         raise InputError("the output folder is one of the runs read; name another folder",
                          path=args.output)
     models = [inference.load_model(r, which=args.which) for r in args.runs]
