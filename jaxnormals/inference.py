@@ -74,8 +74,8 @@ def average_models(models: Sequence[Model], *, name: str = "average") -> Model:
     last model's.
 
     Args:
-      models: one or more models whose configs describe the same parameters
-        (`config.same_parameters`) and the same patch radii.
+      models: one or more models whose configs describe the same parameters and patch
+        radii (`config.same_parameters`).
       name: the result's name.
     Raises:
       InputError: no models, or models of other architectures or radii.
@@ -85,7 +85,7 @@ def average_models(models: Sequence[Model], *, name: str = "average") -> Model:
         raise InputError("average_models needs at least one model")
     last = models[-1]
     for m in models[:-1]:
-        if not same_parameters(m.config.model, last.config.model) or m.scales != last.scales:
+        if not same_parameters(m.config.model, last.config.model):  # radii included
             raise InputError(f"cannot average model {m.name!r} with {last.name!r}: their "
                              "architectures or patch radii differ")
 
