@@ -81,6 +81,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scales", type=_scale, nargs="+", default=None, metavar="S",
                    help="patch radii as fractions of the bbox diagonal; must equal the "
                         "model's (checked), since they are part of the trained model")
+    hood = p.add_mutually_exclusive_group()
+    hood.add_argument("--neighbours", type=_positive, default=None, metavar="K",
+                      help="the smallest patch is the K nearest points (the other scales keep "
+                           "their ratio); default: the model's rule")
+    hood.add_argument("--radius", type=_scale, default=None, metavar="R",
+                      help="the smallest patch is the ball of radius R, in the cloud's units "
+                           "(the other scales keep their ratio); default: the model's rule")
     p.add_argument("--batch-size", type=_positive, default=64, help="patches per network call")
     p.add_argument("--seed", type=_non_negative, default=0,
                    help="seed of the random patch subsets")
@@ -129,8 +136,15 @@ def _predict(args: argparse.Namespace) -> None:
     summary = predict.predict_file(
         args.input, args.output, model=args.ckpt, scales=args.scales, orient=args.orient,
         viewpoint=args.viewpoint, k=args.k, batch_size=args.batch_size, seed=args.seed,
-        chunk_size=args.chunk_size, progress=not (args.no_progress or args.quiet))
+        chunk_size=args.chunk_size, radius=args.radius, neighbours=args.neighbours,
+        progress=not (args.no_progress or args.quiet))
+    hood = summary["neighbourhood"]
+    for warning in hood["warnings"]:
+        print(f"warning: {args.input}: {warning}", file=sys.stderr)
     if not args.quiet:
+        print(f"{args.input}: patches {hood['rule']} (median radius "
+              f"{', '.join(f'{r:.4g}' for r in hood['radii'])} in the cloud's units, "
+              f"{', '.join(map(str, hood['points']))} points)")
         print(f"{args.output}: {summary['points']} points, model {summary['model']} "
               f"(scales {', '.join(map(str, summary['scales']))}), "
               f"{summary['seconds']:.1f} s, {summary['points_per_second']:.0f} points/s")

@@ -24,6 +24,12 @@ NORMAL_LOSSES = ("euclidean", "squared")
 OPTIMIZERS = ("sgd", "adam", "adamw")
 SCHEDULES = ("constant", "cosine")
 DTYPES = ("float32", "bfloat16")
+NEIGHBOURHOODS = ("bbox", "knn")
+# The knn rule's link to the paper's scales: on the built-in training shapes (100k points) the
+# median distance to the 64th nearest point is 0.0150 of the bounding-box diagonal, so a ball
+# of radius s x diagonal holds about 64 (s / 0.015)^2 points (0.03: 256, 0.04: 455).
+KNN_REFERENCE_COUNT = 64
+KNN_REFERENCE_SCALE = 0.015
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,6 +40,13 @@ class ModelConfig:
     scales: tuple[float, ...] = (0.05,)
     # K: points per patch (fixed, so every shape is static).
     num_points: int = 500
+    # Patch neighbourhood: "bbox" (the paper's: balls of radius scale x the bounding-box
+    # diagonal) or "knn" (the neighbours[s] nearest points, divided by the distance to the
+    # farthest: follows the local density; docs/NEIGHBOURHOODS.md).
+    neighbourhood: str = "bbox"
+    # knn: neighbour count of each scale; empty derives them from the scales as the points a
+    # ball of that radius holds on a typical 100k-point object (knn_neighbour_counts).
+    neighbours: tuple[int, ...] = ()
     # Quaternion transformer: shared per-point MLP widths, then FC widths before the 4 outputs.
     stn_point_widths: tuple[int, ...] = (64, 128, 1024)
     stn_fc_widths: tuple[int, ...] = (512, 256)
@@ -80,6 +93,18 @@ def same_parameters(a: ModelConfig, b: ModelConfig) -> bool:
     rounding: equal in every field but COMPUTE_ONLY_FIELDS (so a run trained with
     ``fused_pooling=False`` or in bfloat16 can be resumed or fine-tuned with the defaults)."""
     return dataclasses.replace(b, **{f: getattr(a, f) for f in COMPUTE_ONLY_FIELDS}) == a
+
+
+# ModelConfig fields that say how patches are cut, not what the network is: the parameter
+# tree does not depend on them, so a network trained with one patch rule can start
+# training (--init-from) or run (inference.at_radii) with another.
+PATCH_FIELDS = ("scales", "num_points", "neighbourhood", "neighbours")
+
+
+def same_network(a: ModelConfig, b: ModelConfig) -> bool:
+    """True when `a` and `b` hold the same parameter tree, whatever their PATCH_FIELDS and
+    COMPUTE_ONLY_FIELDS."""
+    return same_parameters(a, dataclasses.replace(b, **{f: getattr(a, f) for f in PATCH_FIELDS}))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,6 +185,12 @@ def validate(config: Config) -> Config:
         raise ConfigError(f"model.scales {m.scales} has duplicates")
     if m.num_points < 1:
         raise ConfigError(f"model.num_points must be >= 1, got {m.num_points}")
+    if m.neighbourhood not in NEIGHBOURHOODS:
+        raise ConfigError(f"model.neighbourhood must be one of {NEIGHBOURHOODS}, "
+                          f"got {m.neighbourhood!r}")
+    if m.neighbours and (len(m.neighbours) != len(m.scales) or min(m.neighbours) < 1):
+        raise ConfigError(f"model.neighbours {m.neighbours} must hold one count >= 1 per scale "
+                          f"{m.scales}")
     if m.pooling not in POOLINGS:
         raise ConfigError(f"model.pooling must be one of {POOLINGS}, got {m.pooling!r}")
     if m.pooling == "plane_weighted" and not m.plane_classifier:
@@ -192,6 +223,15 @@ def validate(config: Config) -> Config:
             f"{len(m.scales)}: give one single-scale run per scale, in the same order, "
             f"or one run trained at all of these scales")
     return config
+
+
+def knn_neighbour_counts(model: ModelConfig) -> tuple[int, ...]:
+    """The neighbour count K_s of each scale under the knn rule: model.neighbours, or
+    ``round(KNN_REFERENCE_COUNT * (s / KNN_REFERENCE_SCALE)^2)`` (at least 3) per scale."""
+    if model.neighbours:
+        return tuple(int(k) for k in model.neighbours)
+    return tuple(max(3, round(KNN_REFERENCE_COUNT * (s / KNN_REFERENCE_SCALE) ** 2))
+                 for s in model.scales)
 
 
 def default_thetas(scales: Sequence[float]) -> tuple[float, ...]:

@@ -258,12 +258,10 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
             "point_logits"])
 
     def plane_patches(ec: EvalCloud, centres: np.ndarray, pseed: int):
-        from jaxnormals import config as config_lib
         from jaxnormals.sampling import PatchSampler
 
-        sampler = PatchSampler(ec.cloud.points, ec.cloud.normals, scales=mc.scales,
-                               num_points=mc.num_points, thetas=config_lib.thetas_of(model.config),
-                               name=ec.cloud.name)
+        sampler = PatchSampler.for_model(model.config, ec.cloud.points, ec.cloud.normals,
+                                         name=ec.cloud.name)
         batch = sampler.sample(centres, np.random.default_rng(pseed))
         logits = np.asarray(logits_fn()(model.variables, batch.patches))
         s = 0  # the smallest radius, where the main plane matters most

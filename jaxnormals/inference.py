@@ -18,7 +18,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from jaxnormals import baselines, checkpoints, nets
-from jaxnormals.config import Config, same_parameters, thetas_of, validate
+from jaxnormals.config import Config, same_parameters, validate
 from jaxnormals.errors import InputError
 from jaxnormals.sampling import PatchSampler, prefetch
 
@@ -261,8 +261,7 @@ def predict_cloud(model: Model, points: np.ndarray, query_indices: np.ndarray | 
     mc = model.config.model
     with_plane = normals is not None
     if sampler is None:
-        sampler = PatchSampler(points, normals, scales=mc.scales, num_points=mc.num_points,
-                               thetas=thetas_of(model.config), name=name)
+        sampler = PatchSampler.for_model(model.config, points, normals, name=name)
     elif (not np.allclose(sampler.scales, mc.scales, rtol=1e-9, atol=0)
           or sampler.num_points != mc.num_points or sampler.num_cloud_points != len(points)
           or (with_plane and not sampler.has_normals)):

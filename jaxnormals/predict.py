@@ -28,7 +28,6 @@ from typing import Any
 import numpy as np
 
 from jaxnormals import checkpoints, io, orientation
-from jaxnormals.config import thetas_of
 from jaxnormals.errors import CheckpointError, InputError
 from jaxnormals.inference import (
     BLOCK,
@@ -154,10 +153,51 @@ def check_cloud_geometry(points: np.ndarray, *, name: str | os.PathLike | None =
         raise InputError("all points lie on one line: a normal is undefined", path=name)
 
 
+# A patch should hold at least this many distinct points: fewer and the network sees
+# a handful of resampled points (describe_neighbourhood warns).
+MIN_PATCH_POINTS = 32
+
+
+def neighbourhood_summary(sampler: PatchSampler, *, probe: int = 256) -> dict[str, Any]:
+    """What the sampler's neighbourhood rule gives on its cloud, for the user: the rule, the
+    median patch radius of each scale in the cloud's units and the median number of cloud
+    points a patch is cut from (measured at `probe` fixed random centres), and warnings
+    when the cloud is too small or too sparse for sensible patches.
+
+    Returns:
+      {"rule": str, "radii": [S floats], "points": [S ints], "warnings": [str, ...]}.
+    """
+    n = sampler.num_cloud_points
+    centres = np.random.default_rng(0).choice(n, size=min(n, probe), replace=False)
+    _, radii = sampler._select(centres, np.random.default_rng(0))
+    radii = np.median(radii, axis=0)
+    if sampler.neighbours is not None:
+        rule = "knn " + ",".join(map(str, sampler.neighbours))
+        counts = np.asarray(sampler.neighbours)
+    else:
+        rule = ("radius " if sampler.neighbourhood == "bbox" and not np.allclose(
+            sampler.radii, np.asarray(sampler.scales) * sampler.diagonal) else "bbox ")
+        rule += ",".join(f"{r:.4g}" for r in sampler.radii)
+        counts = np.array([np.median(sampler._tree.query_ball_point(
+            sampler._points[centres], r, return_length=True)) for r in sampler.radii])
+    warnings = []
+    if n < 10 * MIN_PATCH_POINTS:
+        warnings.append(f"the cloud has only {n} points: patches span much of it, so "
+                        f"normals are smoothed (a classical estimator may do as well)")
+    if counts.min() < MIN_PATCH_POINTS:
+        warnings.append(f"the smallest patch holds a median {int(counts.min())} points "
+                        f"(fewer than {MIN_PATCH_POINTS}): the cloud is too sparse for this "
+                        f"neighbourhood; pass a larger --radius or --neighbours")
+    return {"rule": rule, "radii": [float(r) for r in radii],
+            "points": [int(c) for c in counts], "warnings": warnings}
+
+
 def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray | None = None,
                     *, batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
-                    chunk_size: int | None = 100_000,
-                    progress: bool = False, name: str | os.PathLike | None = None) -> np.ndarray:
+                    chunk_size: int | None = 100_000, radius: float | None = None,
+                    neighbours: int | None = None, progress: bool = False,
+                    name: str | os.PathLike | None = None,
+                    summary: dict[str, Any] | None = None) -> np.ndarray:
     """Unoriented normals at `query_indices` of a cloud, in bounded memory.
 
     The query is processed `chunk_size` positions at a time (rounded up to a multiple of
@@ -176,8 +216,13 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
       batch_size: patches per network call (>= 1).
       seed: seed of the random patch subsets (>= 0).
       chunk_size: query positions per chunk (>= 1), or None for one chunk.
+      radius: an absolute patch radius for the first scale (the cloud's units) instead of
+        the model's neighbourhood rule; the other scales keep their ratio to it.
+      neighbours: the first scale's neighbour count instead of the model's rule (knn
+        patches); the other scales keep their ratio to it.
       progress: show a tqdm bar with points/s.
       name: the cloud's file or name, for messages and the bar.
+      summary: a dict that receives `neighbourhood_summary` of the patches used.
     Returns:
       (M, 3) float32 unit normals (sign arbitrary).
     Raises:
@@ -189,9 +234,12 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
             raise InputError(f"{arg} must be a positive integer, got {value}", path=name)
     if int(seed) != seed or seed < 0:
         raise InputError(f"seed must be a non-negative integer, got {seed}", path=name)
-    mc = model.config.model
-    sampler = PatchSampler(points, None, scales=mc.scales, num_points=mc.num_points,
-                           thetas=thetas_of(model.config), name=name)
+    if radius is not None and not (isinstance(radius, int | float) and 0 < radius < math.inf):
+        raise InputError(f"radius must be a finite number > 0, got {radius}", path=name)
+    sampler = PatchSampler.for_model(model.config, points, None, radius=radius,
+                                     neighbours=neighbours, name=name)
+    if summary is not None:
+        summary.update(neighbourhood_summary(sampler))
     n = sampler.num_cloud_points
     query = np.arange(n) if query_indices is None else np.asarray(query_indices)
     if query.ndim != 1 or query.size == 0:
@@ -212,6 +260,7 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
 def estimate_normals(points: np.ndarray, *, model: Model | str | os.PathLike | None = None,
                      orient: bool = False, viewpoint: Sequence[float] | None = None,
                      k: int = 10, batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
+                     radius: float | None = None, neighbours: int | None = None,
                      progress: bool = False) -> np.ndarray:
     """Normals of every point of a cloud (the library entry point).
 
@@ -224,6 +273,7 @@ def estimate_normals(points: np.ndarray, *, model: Model | str | os.PathLike | N
       k: neighbours of the orientation graph.
       batch_size: patches per network call.
       seed: seed of the random patch subsets.
+      radius, neighbours: override the model's neighbourhood (see `predict_normals`).
       progress: show a progress bar.
     Returns:
       (N, 3) float32 unit normals; unoriented unless `orient` or `viewpoint` is given.
@@ -231,7 +281,8 @@ def estimate_normals(points: np.ndarray, *, model: Model | str | os.PathLike | N
       InputError: bad points or arguments. CheckpointError: no such model.
     """
     m = resolve_model(model)
-    normals = predict_normals(m, points, batch_size=batch_size, seed=seed, progress=progress)
+    normals = predict_normals(m, points, batch_size=batch_size, seed=seed, radius=radius,
+                              neighbours=neighbours, progress=progress)
     return orient_normals(points, normals, orient=orient, viewpoint=viewpoint, k=k)
 
 
@@ -260,8 +311,8 @@ def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, 
                  scales: Sequence[float] | None = None, orient: bool = False,
                  viewpoint: Sequence[float] | None = None, k: int = 10,
                  batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
-                 chunk_size: int | None = 100_000,
-                 progress: bool = False) -> dict[str, Any]:
+                 chunk_size: int | None = 100_000, radius: float | None = None,
+                 neighbours: int | None = None, progress: bool = False) -> dict[str, Any]:
     """Reads a cloud, predicts its normals and writes the cloud with them.
 
     Formats by extension (see `io.read_cloud` / `io.write_cloud`): ``.ply`` (adds nx ny nz
@@ -275,9 +326,10 @@ def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, 
       model: a `Model`, a run-folder path, or None for the shipped weights.
       scales: the patch scales expected, or None; must equal the model's.
       orient, viewpoint, k: see `orient_normals`.
-      batch_size, seed, chunk_size, progress: see `predict_normals`.
+      batch_size, seed, chunk_size, radius, neighbours, progress: see `predict_normals`.
     Returns:
-      a summary dict: points, model, scales, seconds, points_per_second.
+      a summary dict: points, model, scales, seconds, points_per_second, neighbourhood
+      (`neighbourhood_summary`: the rule, radii and patch sizes used, warnings).
     Raises:
       InputError: unreadable/invalid input, unwritable output, mismatched scales.
       CheckpointError: no such model.
@@ -289,14 +341,17 @@ def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, 
     check_scales(m, scales)
     cloud = io.read_cloud(input_path)
     start = time.perf_counter()
+    used: dict[str, Any] = {}
     normals = predict_normals(m, cloud.points, batch_size=batch_size, seed=seed,
-                              chunk_size=chunk_size, progress=progress, name=input_path)
+                              chunk_size=chunk_size, radius=radius, neighbours=neighbours,
+                              progress=progress, name=input_path, summary=used)
     normals = orient_normals(cloud.points, normals, orient=orient, viewpoint=viewpoint, k=k)
     seconds = time.perf_counter() - start
     io.write_cloud(output_path, cloud.points, normals)
     n = cloud.points.shape[0]
     return {"points": n, "model": m.name, "scales": m.scales, "seconds": seconds,
-            "points_per_second": n / seconds if seconds > 0 else float("inf")}
+            "points_per_second": n / seconds if seconds > 0 else float("inf"),
+            "neighbourhood": used}
 
 
 def _check_input(path: Path) -> None:

@@ -7,7 +7,11 @@ The host side of the input pipeline (NumPy/SciPy only, no JAX):
   (the centre included), K of them drawn uniformly without replacement when the ball
   holds at least K, resampled uniformly with replacement when it holds fewer (never
   zero padding), translated to the centre and divided by r so they lie in the unit
-  ball. Radii are fractions of the cloud's bounding-box diagonal.
+  ball. Radii are fractions of the cloud's bounding-box diagonal (the paper's rule,
+  ``neighbourhood="bbox"``), or absolute (``radii=``); with ``neighbourhood="knn"`` a
+  patch is the K_s nearest neighbours of its centre, divided by the distance to the
+  K_s-th, so it follows the local density and no global quantity enters
+  (docs/NEIGHBOURHOODS.md).
 - :func:`plane_labels` computes the Local Plane Features Constraint (LPFC) labels.
 - :class:`TrainBatches` yields the batches of one training epoch, reproducible from
   ``(seed, epoch)`` alone, with cheap resumption through ``start_batch``.
@@ -35,6 +39,7 @@ from scipy.spatial import cKDTree
 from jaxnormals.errors import InputError
 
 __all__ = [
+    "NEIGHBOURHOODS",
     "PatchBatch",
     "PatchSampler",
     "Prefetcher",
@@ -44,6 +49,10 @@ __all__ = [
     "plane_labels",
     "prefetch",
 ]
+
+
+#: The patch neighbourhood rules of :class:`PatchSampler`.
+NEIGHBOURHOODS = ("bbox", "knn")
 
 
 @struct.dataclass
@@ -275,8 +284,15 @@ class _CellGrid:
 class PatchSampler:
     """Multi-scale patch sampler of one point cloud (PCPNet's rules, vectorised).
 
-    Builds one cKDTree when constructed. Radii ``r_s = scales[s] * diag`` where
-    ``diag`` is the length of the bounding-box diagonal.
+    Builds one cKDTree when constructed. Three neighbourhood rules (one per sampler):
+
+    - ``neighbourhood="bbox"`` (the paper's, PCPNet's): balls of radius
+      ``r_s = scales[s] * diag``, ``diag`` the length of the bounding-box diagonal;
+    - ``radii=`` given: balls of these absolute radii (the cloud's units);
+    - ``neighbourhood="knn"``: the ``neighbours[s]`` nearest points of the centre (itself
+      included; all N when the cloud is smaller), divided by the distance to the farthest
+      of them. Nothing global enters: far stray points change no other point's patch, and
+      the patches of a translated or rescaled cloud are the same.
 
     Args:
       points: (N, 3) float coordinates.
@@ -287,6 +303,9 @@ class PatchSampler:
       workers: threads for the cKDTree queries (-1: all cores). Default 1: one batch's
         query is too short for threads to pay off (measured on 2 cores:
         ``bench/sampler.py``); run the sampler in :func:`prefetch` to overlap it.
+      neighbourhood: "bbox" or "knn" (see above).
+      neighbours: S neighbour counts K_s (>= 1) for ``neighbourhood="knn"``.
+      radii: S absolute ball radii (> 0, the cloud's units) instead of the bbox rule.
       name: the cloud's name or path, used in error messages.
     Raises:
       InputError: empty cloud, NaN points, wrong shapes, mismatched normal count,
@@ -296,6 +315,8 @@ class PatchSampler:
     def __init__(self, points: np.ndarray, normals: np.ndarray | None = None, *,
                  scales: Sequence[float], num_points: int = 500,
                  thetas: Sequence[float] | None = None, workers: int = 1,
+                 neighbourhood: str = "bbox", neighbours: Sequence[int] | None = None,
+                 radii: Sequence[float] | None = None,
                  name: str | os.PathLike | None = None):
         self.name = None if name is None else os.fspath(name)
         self._points, self._normals = _check_cloud(points, normals, self.name)
@@ -315,6 +336,9 @@ class PatchSampler:
             if thetas_arr.shape != scales_arr.shape:
                 raise InputError(f"{thetas_arr.size} thetas for {scales_arr.size} scales",
                                  path=self.name)
+        if neighbourhood not in NEIGHBOURHOODS:
+            raise InputError(f"neighbourhood must be one of {NEIGHBOURHOODS}, got "
+                             f"{neighbourhood!r}", path=self.name)
         diag = float(np.linalg.norm(self._points.max(axis=0) - self._points.min(axis=0)))
         if diag <= 0.0:
             raise InputError("the point cloud has zero extent (all points coincide)",
@@ -324,8 +348,31 @@ class PatchSampler:
         self.num_points = int(num_points)
         self.workers = int(workers)
         self.diagonal = diag
-        self.radii = scales_arr * diag
+        self.neighbourhood = neighbourhood
+        self.neighbours: tuple[int, ...] | None = None
         self._tree = cKDTree(self._points)
+        self._grids: tuple[_CellGrid | None, ...] = (None,) * scales_arr.size
+        if neighbourhood == "knn":
+            if radii is not None:
+                raise InputError("radii= and neighbourhood='knn' exclude each other",
+                                 path=self.name)
+            counts = np.asarray(() if neighbours is None else neighbours).reshape(-1)
+            if counts.shape != scales_arr.shape or not all(
+                    int(c) == c and c >= 1 for c in counts):
+                raise InputError(f"neighbourhood='knn' needs one neighbour count >= 1 per "
+                                 f"scale, got {list(counts)} for {scales_arr.size} scales",
+                                 path=self.name)
+            self.neighbours = tuple(min(int(c), self.num_cloud_points) for c in counts)
+            self.radii = None
+            return
+        if radii is not None:
+            self.radii = np.asarray(radii, dtype=np.float64).reshape(-1)
+            if self.radii.shape != scales_arr.shape or not (
+                    np.isfinite(self.radii).all() and (self.radii > 0).all()):
+                raise InputError(f"radii must be one finite radius > 0 per scale, got "
+                                 f"{list(self.radii)}", path=self.name)
+        else:
+            self.radii = scales_arr * diag
         # Cell grids only for the scales whose balls typically hold many more than K
         # points (probed at 64 fixed centres); other scales enumerate every ball.
         probe = np.random.default_rng(0).integers(0, self.num_cloud_points, 64)
@@ -333,6 +380,43 @@ class PatchSampler:
             _CellGrid(self._points, r) if np.median(self._tree.query_ball_point(
                 self._points[probe], r, return_length=True)) >= _GRID_MIN_RATIO * self.num_points
             else None for r in self.radii)
+
+    @classmethod
+    def for_model(cls, config: Any, points: np.ndarray, normals: np.ndarray | None = None,
+                  *, radius: float | None = None, neighbours: int | None = None,
+                  **kwargs: Any) -> PatchSampler:
+        """The sampler of a cloud for a model: its scales, K, LPFC thresholds and
+        neighbourhood rule, from a :class:`jaxnormals.config.Config`.
+
+        Args:
+          config: the model's resolved Config.
+          points, normals: the cloud (see the class).
+          radius: an absolute radius (the cloud's units) for the first scale instead of the
+            model's rule; the others keep their ratio to it (``scales[s] / scales[0]``).
+          neighbours: a neighbour count for the first scale instead of the model's (the knn
+            rule then, whatever the model's); the others keep their ratio to it.
+          **kwargs: ``workers``, ``name``.
+        """
+        from jaxnormals.config import knn_neighbour_counts, thetas_of
+
+        mc = config.model
+        kwargs.update(scales=mc.scales, num_points=mc.num_points, thetas=thetas_of(config))
+        if radius is not None and neighbours is not None:
+            raise InputError("give a radius or a neighbour count, not both",
+                             path=kwargs.get("name"))
+        ratios = np.asarray(mc.scales, dtype=np.float64) / mc.scales[0]
+        if radius is not None:
+            return cls(points, normals, radii=float(radius) * ratios, **kwargs)
+        if neighbours is not None or mc.neighbourhood == "knn":
+            counts = np.asarray(knn_neighbour_counts(mc), dtype=np.float64)
+            if neighbours is not None:
+                if isinstance(neighbours, bool) or int(neighbours) != neighbours or neighbours < 3:
+                    raise InputError(f"neighbours must be an integer >= 3, got {neighbours}",
+                                     path=kwargs.get("name"))
+                counts = neighbours * counts / counts[0]
+            return cls(points, normals, neighbourhood="knn",
+                       neighbours=tuple(max(1, round(c)) for c in counts), **kwargs)
+        return cls(points, normals, **kwargs)
 
     @classmethod
     def from_cloud(cls, cloud: Any, **kwargs: Any) -> PatchSampler:
@@ -381,10 +465,16 @@ class PatchSampler:
         Returns:
           (B, S, K) int64 indices into the cloud.
         """
-        idx = self._check_indices(center_indices)
+        return self._select(self._check_indices(center_indices), rng)[0]
+
+    def _select(self, idx: np.ndarray, rng: np.random.Generator
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """(B, S, K) int64 patch point indices and (B, S) float64 patch radii."""
         b, s, k = idx.size, len(self.scales), self.num_points
         if b == 0:
-            return np.zeros((0, s, k), dtype=np.int64)
+            return np.zeros((0, s, k), dtype=np.int64), np.zeros((0, s))
+        if self.neighbours is not None:
+            return self._knn_indices(idx, rng)
         # Row m = i*S + s. Balls that surely hold >= 2K points: rejection sampling on
         # the scale's cell grid; the others (and any row the grid leaves): the exact
         # enumeration of the ball by one cKDTree query.
@@ -401,7 +491,30 @@ class PatchSampler:
         rest = np.flatnonzero(todo)
         if rest.size:
             out[rest] = self._exact_indices(centres[rest], self.radii[rest % s], rng)
-        return out.reshape(b, s, k)
+        return out.reshape(b, s, k), np.broadcast_to(self.radii, (b, s))
+
+    def _knn_indices(self, idx: np.ndarray, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """The knn rule: for each scale, K of the K_s nearest points (a uniform K-subset
+        when K_s >= K, else K uniform draws with replacement, as the paper resamples small
+        balls); the radius is the distance to the K_s-th nearest point."""
+        b, k = idx.size, self.num_points
+        dist, near = self._tree.query(np.take(self._points, idx, axis=0),
+                                      k=max(self.neighbours), workers=self.workers)
+        dist, near = dist.reshape(b, -1), near.reshape(b, -1)
+        out = np.empty((b, len(self.neighbours), k), dtype=np.int64)
+        radii = np.empty((b, len(self.neighbours)))
+        for si, ks in enumerate(self.neighbours):
+            if ks >= k:
+                pick = np.argsort(rng.random((b, ks)), axis=1)[:, :k]
+            else:
+                pick = np.minimum(np.floor(rng.random((b, k)) * ks).astype(np.int64), ks - 1)
+            out[:, si] = np.take_along_axis(near, pick, axis=1)
+            radii[:, si] = dist[:, ks - 1]
+        # A centre whose K_s neighbours all coincide with it gives an all-zero patch (the
+        # prediction's isolated-point fallback), not a division by zero.
+        radii[radii <= 0] = 1.0
+        return out, radii
 
     def _exact_indices(self, centres: np.ndarray, radii: np.ndarray,
                        rng: np.random.Generator) -> np.ndarray:
@@ -438,10 +551,10 @@ class PatchSampler:
             out[seg_s] = flat.take(starts[seg_s][:, None] + pick)
         return out
 
-    def _normalise(self, idx: np.ndarray, pidx: np.ndarray) -> np.ndarray:
+    def _normalise(self, idx: np.ndarray, pidx: np.ndarray, radii: np.ndarray) -> np.ndarray:
         rel = np.take(self._points, pidx, axis=0)
         rel -= np.take(self._points, idx, axis=0)[:, None, None, :]
-        rel /= self.radii[None, :, None, None]
+        rel /= radii[:, :, None, None]
         return rel.astype(np.float32)
 
     def patches(self, center_indices: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -454,7 +567,7 @@ class PatchSampler:
           (B, S, K, 3) float32 ``(p - p_t) / r_s``, inside the unit ball.
         """
         idx = self._check_indices(center_indices)
-        return self._normalise(idx, self.point_indices(idx, rng))
+        return self._normalise(idx, *self._select(idx, rng))
 
     def sample(self, center_indices: np.ndarray, rng: np.random.Generator) -> PatchBatch:
         """Patches, their normals and LPFC labels around the given centres.
@@ -469,8 +582,8 @@ class PatchSampler:
           InputError: non-integer or out-of-range indices.
         """
         idx = self._check_indices(center_indices)
-        pidx = self.point_indices(idx, rng)
-        patches = self._normalise(idx, pidx)
+        pidx, radii = self._select(idx, rng)
+        patches = self._normalise(idx, pidx, radii)
         point_normals = normals = labels = None
         if self._normals is not None:
             point_normals = np.take(self._normals, pidx, axis=0)

@@ -11,7 +11,6 @@ replicated), so the same code runs on one CPU, on N devices and on a GPU.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -29,7 +28,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from jaxnormals import checkpoints, nets
-from jaxnormals.config import Config, same_parameters, thetas_of, validate
+from jaxnormals.config import Config, same_network, same_parameters, validate
 from jaxnormals.datasets import pcpnet
 from jaxnormals.errors import CheckpointError, ConfigError, JaxNormalsError
 from jaxnormals.inference import Model, predict_cloud
@@ -178,10 +177,8 @@ def resolve_data_dir(config: Config) -> Path:
 
 
 def make_samplers(config: Config, clouds) -> list[PatchSampler]:
-    """One PatchSampler per cloud with the model's scales and K."""
-    mc = config.model
-    return [PatchSampler(c.points, c.normals, scales=mc.scales, num_points=mc.num_points,
-                         thetas=thetas_of(config), name=c.name) for c in clouds]
+    """One PatchSampler per cloud with the model's scales, K and neighbourhood rule."""
+    return [PatchSampler.for_model(config, c.points, c.normals, name=c.name) for c in clouds]
 
 
 def validation_rmse(model: Model, clouds, *, points_per_cloud: int, seed: int = 0) -> float:
@@ -204,13 +201,13 @@ def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) 
     multi-scale model, the gate fresh), or one run with as many scales (fine-tuning, e.g.
     from the shipped weights: every variable restored). The scales of that one run may
     differ from config's: patches are in radius units, so subnetwork s trained at radius
-    r_s starts fine-tuning at config's r_s (the parameter tree does not depend on radii)."""
+    r_s starts fine-tuning at config's r_s; likewise its K and neighbourhood rule may differ
+    (the parameter tree does not depend on config.PATCH_FIELDS)."""
     scales = config.model.scales
     if len(runs) == 1 and len(scales) > 1:
         run_config = checkpoints.read_run_config(runs[0])
         rm = run_config.model
-        same = dataclasses.replace(config.model, scales=rm.scales)
-        if rm.num_scales != len(scales) or not same_parameters(rm, same):
+        if rm.num_scales != len(scales) or not same_network(rm, config.model):
             raise ConfigError(f"--init-from {runs[0]}: one run initialises a {len(scales)}-scale "
                               f"model only when it has {len(scales)} scales (it has "
                               f"{rm.scales}) and its widths and options equal this config's; "
@@ -224,8 +221,7 @@ def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) 
         if rm.num_scales != 1 or not math.isclose(rm.scales[0], scale):
             raise ConfigError(f"--init-from {run} was trained at scales {rm.scales}, but scale "
                               f"{scale} needs a single-scale run at exactly that scale")
-        same = dataclasses.replace(config.model, scales=rm.scales)
-        if not same_parameters(rm, same):
+        if not same_network(rm, config.model):
             raise ConfigError(f"--init-from {run}: its model widths/options differ from this "
                               f"config's (compare {run}/config.json)")
         like = jax.eval_shape(lambda rm=rm: nets.init(jax.random.key(0), rm))

@@ -1,4 +1,4 @@
-"""Command line: ``python -m jaxnormals.datasets {builtin,meshes,merge} ...``."""
+"""Command line: ``python -m jaxnormals.datasets {builtin,meshes,scenes,strays,merge} ...``."""
 
 from __future__ import annotations
 
@@ -7,9 +7,18 @@ import sys
 import time
 from pathlib import Path
 
+from jaxnormals.datasets import pcpnet
 from jaxnormals.datasets.builtin import generate_builtin
-from jaxnormals.datasets.meshes import MESH_EXTENSIONS, convert_meshes, merge_datasets
-from jaxnormals.errors import JaxNormalsError
+from jaxnormals.datasets.meshes import (
+    DEFAULT_MESH_SPLIT,
+    MESH_EXTENSIONS,
+    SPLITS,
+    add_strays,
+    convert_meshes,
+    merge_datasets,
+)
+from jaxnormals.datasets.scenes import write_scenes
+from jaxnormals.errors import InputError, JaxNormalsError
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -30,6 +39,27 @@ def _parser() -> argparse.ArgumentParser:
                         "relative to the patch radius; see crop_mesh)")
     m.add_argument("--crop-size", type=float, default=0.5,
                    help="the pieces' cube side, a fraction of the mesh's largest side")
+    m.add_argument("--size-tag", default=pcpnet.SIZE_TAG,
+                   help="tag between a cloud's stem and suffix (default PCPNet's 100k; e.g. 10k)")
+    m.add_argument("--splits", nargs="+", choices=SPLITS, default=SPLITS,
+                   help="convert only the meshes of these splits")
+    r = sub.add_parser("scenes", help="rooms furnished with meshes, scanner-like density")
+    r.add_argument("--meshes", required=True, type=Path, help="folder of obj/ply/off/stl files")
+    r.add_argument("--out", required=True, type=Path, help="destination folder")
+    r.add_argument("--split", choices=SPLITS, required=True,
+                   help="which meshes of the default split furnish the rooms, and which list "
+                        "the rooms go in")
+    r.add_argument("--count", type=int, default=4, help="rooms")
+    r.add_argument("--objects", type=int, default=6, help="meshes per room")
+    r.add_argument("--num-points", type=int, default=300_000, help="points per cloud")
+    r.add_argument("--num-pidx", type=int, default=5000, help="evaluated indices per cloud")
+    r.add_argument("--seed", type=int, default=0, help="random seed")
+    st = sub.add_parser("strays", help="copy a list's clouds with far stray points added")
+    st.add_argument("--data", required=True, type=Path, help="source dataset folder")
+    st.add_argument("--out", required=True, type=Path, help="destination folder")
+    st.add_argument("--count", type=int, default=20, help="stray points per cloud")
+    st.add_argument("--list", default=pcpnet.TEST_ALL_LIST, help="list file of the clouds")
+    st.add_argument("--seed", type=int, default=0, help="random seed")
     for p in (b, m):
         p.add_argument("--num-points", type=int, default=100_000, help="points per cloud")
         p.add_argument("--num-pidx", type=int, default=5000, help="evaluated indices per cloud")
@@ -41,6 +71,12 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _mesh_files(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        raise InputError("not a folder of meshes", path=folder)
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Runs the command line; returns the exit status."""
     args = _parser().parse_args(argv)
@@ -50,16 +86,27 @@ def main(argv: list[str] | None = None) -> int:
             out = generate_builtin(args.out, seed=args.seed, num_points=args.num_points,
                                    num_pidx=args.num_pidx)
         elif args.command == "meshes":
-            paths = sorted(p for p in args.meshes.iterdir()
-                           if p.suffix.lower() in MESH_EXTENSIONS)
-            split = None
+            paths = _mesh_files(args.meshes)
+            split = dict(DEFAULT_MESH_SPLIT)
             if args.test is not None:
                 split = {p.stem: "train" for p in paths}
                 split.update({s: "validation" for s in args.validation})
                 split.update({s: "test" for s in args.test})
+            paths = [p for p in paths if split.get(p.stem, "train") in args.splits
+                     or p.stem not in split]
             out = convert_meshes(paths, args.out, split=split, seed=args.seed,
                                  num_points=args.num_points, num_pidx=args.num_pidx,
-                                 crops=args.crops, crop_size=args.crop_size)
+                                 crops=args.crops, crop_size=args.crop_size,
+                                 size_tag=args.size_tag)
+        elif args.command == "scenes":
+            paths = [p for p in _mesh_files(args.meshes)
+                     if DEFAULT_MESH_SPLIT.get(p.stem) == args.split]
+            out = write_scenes(paths, args.out, split=args.split, count=args.count,
+                               seed=args.seed, num_points=args.num_points,
+                               num_pidx=args.num_pidx, objects=args.objects)
+        elif args.command == "strays":
+            out = add_strays(args.data, args.out, count=args.count, seed=args.seed,
+                             list_file=args.list)
         else:
             out = merge_datasets(args.out, *args.sources, link=not args.copy)
     except JaxNormalsError as exc:

@@ -20,18 +20,31 @@ from tqdm import tqdm
 from jaxnormals.datasets import pcpnet
 from jaxnormals.datasets.builtin import MARKER, write_lists, write_marker, write_variants
 from jaxnormals.errors import ConfigError, InputError
-from jaxnormals.io import read_shape_list, write_shape_list
+from jaxnormals.io import (
+    PointCloud,
+    read_pcpnet_cloud,
+    read_shape_list,
+    write_pcpnet_cloud,
+    write_shape_list,
+)
 
 MESH_EXTENSIONS = (".obj", ".ply", ".off", ".stl")
 SPLITS = ("train", "validation", "test")
 
-#: A split of the 14 meshes in shared/meshes/train/ (by file stem): the test set holds back
-#: two CAD parts with sharp features and one organic shape, validation one of each.
+#: A split of the 33 meshes in shared/meshes/train/ (by file stem): the test set holds back
+#: two CAD parts with sharp features and one organic shape; validation two of each (spot and
+#: abc8 from the first 14, skull and angle_block from the 19 added later); the rest train.
 DEFAULT_MESH_SPLIT: Mapping[str, str] = {
     "abc4_00000008": "train", "bunny": "train", "blub_fish": "train", "cheburashka": "train",
     "fandisk": "train", "homer": "train", "horse": "train", "idler_riser": "train",
     "plate_holes": "train",
-    "spot": "validation", "abc8_00000007": "validation",
+    "boot": "train", "box": "train", "cat": "train", "console_table": "train",
+    "counter": "train", "cycloidal": "train", "demosthenes": "train", "fixed_top": "train",
+    "hammer": "train", "hand": "train", "human_man": "train", "koala": "train",
+    "mountain": "train", "pins": "train", "round": "train", "sword": "train",
+    "wingnut": "train",
+    "spot": "validation", "abc8_00000007": "validation", "skull": "validation",
+    "angle_block": "validation",
     "armadillo": "test", "featuretype": "test", "rocker_arm": "test",
 }
 
@@ -96,7 +109,8 @@ def crop_mesh(mesh: trimesh.Trimesh, rng: np.random.Generator, *, size: float = 
 def convert_meshes(mesh_paths: Iterable[str | os.PathLike], out_dir: str | os.PathLike, *,
                    split: Mapping[str, str] | None = None, seed: int = 0,
                    num_points: int = 100_000, num_pidx: int = 5000, crops: int = 0,
-                   crop_size: float = 0.5, progress: bool = True) -> Path:
+                   crop_size: float = 0.5, size_tag: str = pcpnet.SIZE_TAG,
+                   progress: bool = True) -> Path:
     """Writes a PCPNet-layout dataset sampled from meshes.
 
     Each mesh ``<stem>.<ext>`` becomes clouds ``<stem>100k<suffix>``: the four noise levels for
@@ -114,6 +128,8 @@ def convert_meshes(mesh_paths: Iterable[str | os.PathLike], out_dir: str | os.Pa
       num_pidx: evaluated indices per cloud.
       crops: pieces per training mesh (0: none).
       crop_size: the pieces' cube side, as a fraction of the mesh's largest side.
+      size_tag: the tag between a cloud's stem and its suffix (PCPNet's "100k"; see
+        pcpnet.size_tag for other sizes).
       progress: show a tqdm bar.
 
     Returns:
@@ -146,7 +162,7 @@ def convert_meshes(mesh_paths: Iterable[str | os.PathLike], out_dir: str | os.Pa
         rng = np.random.default_rng([seed, k])
         mesh = load_mesh(path)
         written[which].append(write_variants(
-            out, path.stem + pcpnet.SIZE_TAG, _draw_mesh(mesh), rng,
+            out, path.stem + size_tag, _draw_mesh(mesh), rng,
             num_points=num_points, num_pidx=num_pidx, density=which == "test"))
         for i in range(crops if which == "train" else 0):
             try:
@@ -154,7 +170,7 @@ def convert_meshes(mesh_paths: Iterable[str | os.PathLike], out_dir: str | os.Pa
             except InputError as exc:
                 raise InputError(exc.problem, path=path) from None
             written["train"].append(write_variants(
-                out, f"{path.stem}_crop{i}{pcpnet.SIZE_TAG}", _draw_mesh(piece),
+                out, f"{path.stem}_crop{i}{size_tag}", _draw_mesh(piece),
                 np.random.default_rng([seed, k, 1 + i, 1]), num_points=num_points,
                 num_pidx=num_pidx, density=False))
     write_lists(out, written["train"], written["validation"], written["test"])
@@ -162,6 +178,45 @@ def convert_meshes(mesh_paths: Iterable[str | os.PathLike], out_dir: str | os.Pa
                        "num_pidx": num_pidx, "meshes": sorted(stems), "crops": crops,
                        "crop_size": crop_size,
                        "seconds": round(time.perf_counter() - start, 2)})
+    return out
+
+
+def add_strays(source: str | os.PathLike, out_dir: str | os.PathLike, *, count: int = 20,
+               seed: int = 0, list_file: str = pcpnet.TEST_ALL_LIST) -> Path:
+    """Copies the clouds of a list with `count` far stray points appended to each.
+
+    The strays lie at 2-5 bounding-box diagonals from the cloud's centre in random
+    directions, with a placeholder normal (0, 0, 1); the ``.pidx`` is unchanged (strays are
+    never evaluated), and every list file of `source` naming these clouds is copied, so a
+    table of `out_dir` compares point for point with one of `source`.
+
+    Raises:
+      ConfigError: count < 1. InputError: a missing list or cloud.
+    """
+    if count < 1:
+        raise ConfigError(f"count must be >= 1, got {count}")
+    source, out = Path(source), Path(out_dir)
+    names = read_shape_list(source / list_file, check_exists=True)
+    out.mkdir(parents=True, exist_ok=True)
+    for k, name in enumerate(names):
+        cloud = read_pcpnet_cloud(source, name, require_normals=False)
+        rng = np.random.default_rng([seed, k])
+        pts = cloud.points.astype(np.float64)
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        direction = rng.standard_normal((count, 3))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        far = (lo + hi) / 2 + direction * rng.uniform(2, 5, (count, 1)) * np.linalg.norm(hi - lo)
+        normals = None if cloud.normals is None else np.concatenate(
+            [cloud.normals, np.tile(np.float32([0, 0, 1]), (count, 1))])
+        write_pcpnet_cloud(out, PointCloud(name, np.concatenate([pts, far]).astype(np.float32),
+                                           normals, None, cloud.pidx))
+    for lst in _list_files():
+        if (source / lst).is_file():
+            kept = [n for n in read_shape_list(source / lst, allow_empty=True) if n in names]
+            if kept:
+                write_shape_list(out / lst, kept)
+    write_marker(out, {"kind": "strays", "source": str(source.resolve()), "count": count,
+                       "seed": seed})
     return out
 
 

@@ -43,6 +43,13 @@ CATEGORY_SUFFIXES: tuple[str, ...] = (*NOISE_SUFFIXES, *DENSITY_SUFFIXES)
 SIZE_TAG = "100k"
 
 
+def size_tag(num_points: int) -> str:
+    """The size tag of a cloud of `num_points` points: 100000 -> "100k", 2500 -> "2.5k"."""
+    if num_points >= 1000:
+        return f"{num_points / 1000:g}k"
+    return str(num_points)
+
+
 def load_split(folder: str | os.PathLike, list_file: str, *, require_normals: bool = True,
                cache: bool = True) -> list[PointCloud]:
     """Loads every cloud named in one list file of a PCPNet-layout folder.
