@@ -496,8 +496,8 @@ class PatchSampler:
     def _knn_indices(self, idx: np.ndarray, rng: np.random.Generator
                      ) -> tuple[np.ndarray, np.ndarray]:
         """The knn rule: for each scale, K of the K_s nearest points (a uniform K-subset
-        when K_s >= K, else K uniform draws with replacement, as the paper resamples small
-        balls); the radius is the distance to the K_s-th nearest point."""
+        when K_s >= K; else every one of them, each ceil(K / K_s) or floor(K / K_s) times, in
+        random order); the radius is the distance to the K_s-th nearest point."""
         b, k = idx.size, self.num_points
         dist, near = self._tree.query(np.take(self._points, idx, axis=0),
                                       k=max(self.neighbours), workers=self.workers)
@@ -505,10 +505,8 @@ class PatchSampler:
         out = np.empty((b, len(self.neighbours), k), dtype=np.int64)
         radii = np.empty((b, len(self.neighbours)))
         for si, ks in enumerate(self.neighbours):
-            if ks >= k:
-                pick = np.argsort(rng.random((b, ks)), axis=1)[:, :k]
-            else:
-                pick = np.minimum(np.floor(rng.random((b, k)) * ks).astype(np.int64), ks - 1)
+            perm = np.argsort(rng.random((b, ks)), axis=1)
+            pick = np.tile(perm, (1, -(-k // ks)))[:, :k]
             out[:, si] = np.take_along_axis(near, pick, axis=1)
             radii[:, si] = dist[:, ks - 1]
         # A centre whose K_s neighbours all coincide with it gives an all-zero patch (the

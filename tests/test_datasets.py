@@ -490,9 +490,16 @@ def test_cli(tmp_path):
                      "--num-pidx", "10"]) == 0
     assert len(read_shape_list(tmp_path / "b" / pcpnet.TRAINING_LIST)) == 32
     (tmp_path / "m").mkdir()
-    trimesh.creation.box().export(tmp_path / "m" / "box.ply")
+    trimesh.creation.box().export(tmp_path / "m" / "crate.ply")
     assert cli_main(["meshes", "--meshes", str(tmp_path / "m"), "--out", str(tmp_path / "d"),
-                     "--num-points", "200", "--num-pidx", "10", "--test", "box"]) == 0
-    assert read_shape_list(tmp_path / "d" / pcpnet.TEST_ALL_LIST)[0] == "box100k"
+                     "--num-points", "200", "--num-pidx", "10", "--test", "crate"]) == 0
+    assert read_shape_list(tmp_path / "d" / pcpnet.TEST_ALL_LIST)[0] == "crate100k"
     assert cli_main(["meshes", "--meshes", str(tmp_path / "m"), "--out", str(tmp_path / "e"),
-                     "--num-points", "200"]) == 2  # box is not in the default split
+                     "--num-points", "200"]) == 2  # crate is not in the default split
+    # --size-tag names the clouds by their size, --splits converts only those splits
+    assert cli_main(["meshes", "--meshes", str(tmp_path / "m"), "--out", str(tmp_path / "f"),
+                     "--num-points", "200", "--num-pidx", "10", "--test", "crate",
+                     "--size-tag", "0.2k", "--splits", "test"]) == 0
+    assert read_shape_list(tmp_path / "f" / pcpnet.TEST_ALL_LIST)[0] == "crate0.2k"
+    assert cli_main(["meshes", "--meshes", str(tmp_path / "m"), "--out", str(tmp_path / "g"),
+                     "--num-points", "200", "--test", "crate", "--splits", "train"]) == 2

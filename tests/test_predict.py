@@ -229,13 +229,14 @@ def test_average_models_is_the_leafwise_mean(tiny):
     soup = average_models([tiny, other], name="soup")
     assert soup.name == "soup" and soup.config == tiny.config
     leaves = zip(jax.tree.leaves(tiny.variables), jax.tree.leaves(other.variables),
-                 jax.tree.leaves(soup.variables))
+                 jax.tree.leaves(soup.variables), strict=True)
     for a, b, m in leaves:
         assert m.dtype == np.asarray(a).dtype
         np.testing.assert_allclose(m, (np.asarray(a, np.float64) + b) / 2, rtol=1e-6, atol=1e-7)
     # The two random inits differ, so the mean is a third model (zero biases aside).
-    assert any(not np.allclose(a, m) for a, m in zip(jax.tree.leaves(tiny.variables["params"]),
-                                                     jax.tree.leaves(soup.variables["params"])))
+    assert any(not np.allclose(a, m) for a, m in zip(
+        jax.tree.leaves(tiny.variables["params"]), jax.tree.leaves(soup.variables["params"]),
+        strict=True))
     # The average of a model with itself predicts exactly what the model does.
     pts = _sphere(400)
     np.testing.assert_array_equal(predict.predict_normals(average_models([tiny, tiny]), pts),
