@@ -19,7 +19,8 @@ from scipy.spatial import cKDTree
 
 from jaxnormals.errors import InputError
 
-__all__ = ["DEFAULT_K_SWEEP", "jet_coefficient_count", "jet_normals", "pca_normals"]
+__all__ = ["DEFAULT_K_SWEEP", "jet_coefficient_count", "jet_normals", "pca_normals",
+           "pca_with_variation"]
 
 #: Neighbourhood sizes (points) swept by the evaluation for both baselines: small,
 #: medium, large and extra large, in the spirit of PCPNet's small/medium/large baseline
@@ -146,6 +147,33 @@ def pca_normals(points, query_indices=None, *, k: int, tree: cKDTree | None = No
     for sl, nb, _ in _neighbourhoods(pts, q, k, tree, workers, chunk, nbrs):
         out[sl] = _pca_frames(nb)[:, :, 0]
     return out
+
+
+def pca_with_variation(points, query_indices=None, *, k: int, tree: cKDTree | None = None,
+                       workers: int = 1, chunk: int = _DEFAULT_CHUNK,
+                       source: str | os.PathLike | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """PCA normals and the surface variation of each kNN neighbourhood (Pauly et al. 2002).
+
+    The variation ``l0 / (l0 + l1 + l2)`` of the covariance's ascending eigenvalues is 0 on a
+    plane, grows with curvature, noise and creases inside the neighbourhood, and is at most
+    1/3; it is unitless, so one threshold serves every scale of cloud.
+
+    Args:
+      points, query_indices, k, tree, workers, chunk, source: as `pca_normals`.
+    Returns:
+      (M, 3) float32 unit normals (unoriented) and (M,) float32 variations in [0, 1/3].
+    """
+    pts, q, tree = _prepare(points, query_indices, k, tree, source)
+    normals = np.empty((q.shape[0], 3), dtype=np.float32)
+    variation = np.empty(q.shape[0], dtype=np.float32)
+    for sl, nb, _ in _neighbourhoods(pts, q, k, tree, workers, chunk):
+        d = nb - nb.mean(axis=1, keepdims=True)
+        values, vectors = np.linalg.eigh(np.matmul(d.transpose(0, 2, 1), d) / nb.shape[1])
+        normals[sl] = vectors[:, :, 0]
+        total = values.sum(axis=1)
+        variation[sl] = np.where(total > 0, values[:, 0] / np.where(total > 0, total, 1), 0)
+    return normals, variation
 
 
 def _monomial_exponents(order: int) -> np.ndarray:

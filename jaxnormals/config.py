@@ -162,14 +162,27 @@ class TrainConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class InferenceConfig:
+    """How a trained model is used on whole clouds (not part of training)."""
+
+    # The fast path: points whose fast_neighbours-point neighbourhood has a surface variation
+    # l0 / (l0 + l1 + l2) below this get the PCA normal of that neighbourhood instead of the
+    # network's (flat, clean regions; baselines.pca_with_variation). 0 = the network
+    # everywhere.
+    fast_variation: float = 0.0
+    fast_neighbours: int = 16
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
-    """Everything a run is: model, data and training."""
+    """Everything a run is: model, data, training and how it is used."""
 
     # Preset name, for the record.
     name: str = "default"
     model: ModelConfig = ModelConfig()
     data: DataConfig = DataConfig()
     train: TrainConfig = TrainConfig()
+    inference: InferenceConfig = InferenceConfig()
 
 
 def validate(config: Config) -> Config:
@@ -217,6 +230,12 @@ def validate(config: Config) -> Config:
                           f"got {t.normal_loss!r}")
     if t.learning_rate <= 0:
         raise ConfigError(f"train.learning_rate must be > 0, got {t.learning_rate}")
+    if not 0 <= config.inference.fast_variation <= 1 / 3:
+        raise ConfigError(f"inference.fast_variation must be in [0, 1/3], got "
+                          f"{config.inference.fast_variation}")
+    if config.inference.fast_neighbours < 3:
+        raise ConfigError(f"inference.fast_neighbours must be >= 3, got "
+                          f"{config.inference.fast_neighbours}")
     if t.init_from and len(t.init_from) not in (1, len(m.scales)):
         raise ConfigError(
             f"train.init_from names {len(t.init_from)} runs but model.scales has "

@@ -173,7 +173,8 @@ def block_batches(sampler: PatchSampler, query: np.ndarray, *, batch_size: int, 
     Position ``i`` of `query` lies in block ``block_start + i // BLOCK``, whose patches
     are cut with ``np.random.default_rng([seed, block])``: a position's patch depends on
     (seed, its block's centres) only, not on `batch_size` nor on where the query was
-    split (split at multiples of BLOCK and pass the chunk's first block).
+    split (split at multiples of BLOCK and pass the chunk's first block). With knn patches
+    a point's patch depends on (seed, the point) alone, whatever the query.
 
     Args:
       sampler: the cloud's `PatchSampler`.
@@ -195,7 +196,10 @@ def block_batches(sampler: PatchSampler, query: np.ndarray, *, batch_size: int, 
         return patches, labels
 
     for i, offset in enumerate(range(0, query.size, BLOCK)):
-        rng = np.random.default_rng([seed, block_start + i])
+        # knn patches draw from (salt, centre) alone (sampling.point_keys): one generator
+        # state for every block makes a point's patch depend on (seed, point) only.
+        rng = np.random.default_rng(seed if sampler.neighbours is not None
+                                    else [seed, block_start + i])
         centres = query[offset:offset + BLOCK]
         if with_labels:
             b = sampler.sample(centres, rng)
@@ -226,7 +230,8 @@ def _check_int(value: Any, what: str, least: int, name: Any) -> int:
 def predict_cloud(model: Model, points: np.ndarray, query_indices: np.ndarray | None = None, *,
                   batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
                   normals: np.ndarray | None = None,
-                  progress: bool = False, name: str | None = None, block_start: int = 0,
+                  progress: bool | tqdm = False, name: str | None = None,
+                  block_start: int = 0,
                   sampler: PatchSampler | None = None) -> Prediction:
     """Predicts normals at `query_indices` of a cloud (all points when None).
 
@@ -243,7 +248,8 @@ def predict_cloud(model: Model, points: np.ndarray, query_indices: np.ndarray | 
       seed: seed of the random patch subsets (>= 0).
       normals: (N, 3) ground-truth normals; when given, main-plane logits and LPFC labels
         are returned too.
-      progress: show a progress bar with points/s.
+      progress: show a progress bar with points/s; or a tqdm bar to advance (left open,
+        so that one bar spans several calls).
       name: the cloud's name, for messages.
       block_start: the block number of the query's first position (>= 0): a query split
         at multiples of BLOCK, each part predicted with its first block, gives the result
@@ -277,8 +283,9 @@ def predict_cloud(model: Model, points: np.ndarray, query_indices: np.ndarray | 
     batches = block_batches(sampler, query, batch_size=batch_size, seed=seed,
                             block_start=block_start, with_labels=with_plane)
     outs: dict[str, list[np.ndarray]] = {"n": [], "w": [], "s": [], "l": [], "y": []}
+    own_bar = not isinstance(progress, tqdm)
     bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=name or "predict",
-               leave=False)
+               leave=False) if own_bar else progress
     with prefetch(batches, size=2) as stream:
         for count, patches, labels in stream:
             got = jax.device_get(forward(variables, patches))
@@ -287,7 +294,8 @@ def predict_cloud(model: Model, points: np.ndarray, query_indices: np.ndarray | 
             if with_plane:
                 outs["y"].append(labels[:count])
             bar.update(count)
-    bar.close()
+    if own_bar:
+        bar.close()
     cat = {k: np.concatenate(v) if v else None for k, v in outs.items()}
     # A ball holding only its centre (an isolated point: the cloud is sparser than the
     # patch radius) gives an all-zero patch and no normal: use the PCA normal of the

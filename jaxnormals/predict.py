@@ -26,8 +26,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
-from jaxnormals import checkpoints, io, orientation
+from jaxnormals import baselines, checkpoints, io, orientation
 from jaxnormals.errors import CheckpointError, InputError
 from jaxnormals.inference import (
     BLOCK,
@@ -169,7 +170,7 @@ def neighbourhood_summary(sampler: PatchSampler, *, probe: int = 256) -> dict[st
     """
     n = sampler.num_cloud_points
     centres = np.random.default_rng(0).choice(n, size=min(n, probe), replace=False)
-    _, radii = sampler._select(centres, np.random.default_rng(0))
+    radii = sampler.patch_radii(centres, np.random.default_rng(0))
     radii = np.median(radii, axis=0)
     if sampler.neighbours is not None:
         rule = "knn " + ",".join(map(str, sampler.neighbours))
@@ -178,8 +179,8 @@ def neighbourhood_summary(sampler: PatchSampler, *, probe: int = 256) -> dict[st
         rule = ("radius " if sampler.neighbourhood == "bbox" and not np.allclose(
             sampler.radii, np.asarray(sampler.scales) * sampler.diagonal) else "bbox ")
         rule += ",".join(f"{r:.4g}" for r in sampler.radii)
-        counts = np.array([np.median(sampler._tree.query_ball_point(
-            sampler._points[centres], r, return_length=True)) for r in sampler.radii])
+        counts = np.array([np.median(sampler.tree.query_ball_point(
+            sampler.points[centres], r, return_length=True)) for r in sampler.radii])
     warnings = []
     if n < 10 * MIN_PATCH_POINTS:
         warnings.append(f"the cloud has only {n} points: patches span much of it, so "
@@ -197,7 +198,8 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
                     chunk_size: int | None = 100_000, radius: float | None = None,
                     neighbours: int | None = None, progress: bool = False,
                     name: str | os.PathLike | None = None,
-                    summary: dict[str, Any] | None = None) -> np.ndarray:
+                    summary: dict[str, Any] | None = None,
+                    fast_variation: float | None = None) -> np.ndarray:
     """Unoriented normals at `query_indices` of a cloud, in bounded memory.
 
     The query is processed `chunk_size` positions at a time (rounded up to a multiple of
@@ -222,7 +224,11 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
         patches); the other scales keep their ratio to it.
       progress: show a tqdm bar with points/s.
       name: the cloud's file or name, for messages and the bar.
-      summary: a dict that receives `neighbourhood_summary` of the patches used.
+      summary: a dict that receives `neighbourhood_summary` of the patches used, and
+        ``fast_share``, the fraction of the query given the fast path's normal.
+      fast_variation: the fast path's threshold (see config.InferenceConfig; 0 = the
+        network everywhere), or None for the model's ``config.inference.fast_variation``.
+        Where the network runs, knn models give exactly the normals of the full network.
     Returns:
       (M, 3) float32 unit normals (sign arbitrary).
     Raises:
@@ -249,11 +255,29 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     chunk = max(BLOCK, math.ceil(chunk / BLOCK) * BLOCK)
     label = None if name is None else os.fspath(name)
     out = np.empty((query.size, 3), dtype=np.float32)
-    for start in range(0, query.size, chunk):
-        out[start:start + chunk] = predict_cloud(
-            model, points, query[start:start + chunk], batch_size=batch_size, seed=seed,
-            progress=progress, name=label, block_start=start // BLOCK,
-            sampler=sampler).normals
+    inference = model.config.inference
+    threshold = inference.fast_variation if fast_variation is None else float(fast_variation)
+    if not 0 <= threshold <= 1 / 3:
+        raise InputError(f"fast_variation must be in [0, 1/3], got {threshold}", path=name)
+    bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=label or "predict",
+               smoothing=0.05)
+    positions = np.arange(query.size)
+    if threshold > 0 and n >= inference.fast_neighbours:
+        fast_normals, variation = baselines.pca_with_variation(
+            sampler.points, query, k=inference.fast_neighbours, tree=sampler.tree, workers=-1,
+            source=name)
+        flat = variation < threshold
+        out[flat] = fast_normals[flat]
+        positions = np.flatnonzero(~flat)
+        bar.update(int(flat.sum()))
+    if summary is not None:
+        summary["fast_share"] = 1.0 - positions.size / query.size
+    for start in range(0, positions.size, chunk):
+        part = positions[start:start + chunk]
+        out[part] = predict_cloud(
+            model, points, query[part], batch_size=batch_size, seed=seed,
+            progress=bar, name=label, block_start=start // BLOCK, sampler=sampler).normals
+    bar.close()
     return out
 
 

@@ -165,6 +165,30 @@ _GRID_MIN_RATIO = 4.0
 _REJECTION_MAX_BUDGET = 16
 
 
+def point_keys(salt: int, centres: np.ndarray, scale: int, count: int) -> np.ndarray:
+    """Uniform [0, 1) numbers, a pure function of (salt, centre index, scale, rank).
+
+    SplitMix64 (Steele et al. 2014) of a per-(centre, scale, rank) counter: cheap,
+    vectorised, and independent of which other centres are drawn with it.
+
+    Args:
+      salt: an integer in [0, 2^63).
+      centres: (B,) int centre indices.
+      scale: the scale's index.
+      count: numbers per centre.
+    Returns:
+      (B, count) float64.
+    """
+    with np.errstate(over="ignore"):
+        z = (np.asarray(centres, np.uint64)[:, None] * np.uint64(0x9E3779B97F4A7C15)
+             + np.arange(count, dtype=np.uint64) * np.uint64(0xD1B54A32D192ED03)
+             + np.uint64(salt) + np.uint64(scale + 1) * np.uint64(0x94D049BB133111EB))
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z ^= z >> np.uint64(31)
+    return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 2**53)
+
+
 class _CellGrid:
     """The cloud's points bucketed in cubic cells of edge ``h = r / 3`` (one patch scale).
 
@@ -430,6 +454,20 @@ class PatchSampler:
         return cls(cloud.points, cloud.normals, **kwargs)
 
     @property
+    def points(self) -> np.ndarray:
+        """(N, 3) float64, the cloud (read-only use)."""
+        return self._points
+
+    @property
+    def tree(self) -> cKDTree:
+        """The cloud's cKDTree (shared with callers that query the same points)."""
+        return self._tree
+
+    def patch_radii(self, center_indices: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """(B, S) float64 radius of each patch (the cloud's units) around the given centres."""
+        return self._select(self._check_indices(center_indices), rng)[1]
+
+    @property
     def num_cloud_points(self) -> int:
         """N, the number of points in the cloud."""
         return self._points.shape[0]
@@ -497,15 +535,20 @@ class PatchSampler:
                      ) -> tuple[np.ndarray, np.ndarray]:
         """The knn rule: for each scale, K of the K_s nearest points (a uniform K-subset
         when K_s >= K; else every one of them, each ceil(K / K_s) or floor(K / K_s) times, in
-        random order); the radius is the distance to the K_s-th nearest point."""
+        random order); the radius is the distance to the K_s-th nearest point.
+
+        The random order of a centre's neighbours comes from `point_keys` of one salt drawn
+        from `rng`, the centre's index and the scale: a patch depends on the generator's
+        state and its own centre only, not on the other centres of the batch."""
         b, k = idx.size, self.num_points
         dist, near = self._tree.query(np.take(self._points, idx, axis=0),
                                       k=max(self.neighbours), workers=self.workers)
         dist, near = dist.reshape(b, -1), near.reshape(b, -1)
         out = np.empty((b, len(self.neighbours), k), dtype=np.int64)
         radii = np.empty((b, len(self.neighbours)))
+        salt = int(rng.integers(0, 2**63))
         for si, ks in enumerate(self.neighbours):
-            perm = np.argsort(rng.random((b, ks)), axis=1)
+            perm = np.argsort(point_keys(salt, idx, si, ks), axis=1)
             pick = np.tile(perm, (1, -(-k // ks)))[:, :k]
             out[:, si] = np.take_along_axis(near, pick, axis=1)
             radii[:, si] = dist[:, ks - 1]
