@@ -88,6 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
     hood.add_argument("--radius", type=_scale, default=None, metavar="R",
                       help="the smallest patch is the ball of radius R, in the cloud's units "
                            "(the other scales keep their ratio); default: the model's rule")
+    p.add_argument("--fast-variation", type=float, default=None, metavar="T",
+                   help="the fast path's surface-variation threshold: PCA normals where a "
+                        "16-point neighbourhood is flatter than T, the network elsewhere; 0 "
+                        "runs the network everywhere (default: the model's)")
     p.add_argument("--batch-size", type=_positive, default=64, help="patches per network call")
     p.add_argument("--seed", type=_non_negative, default=0,
                    help="seed of the random patch subsets")
@@ -113,11 +117,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the folder to write (an earlier export there is replaced)")
     e.add_argument("--which", choices=("best", "last"), default="best",
                    help="each run's best-validation checkpoint (default) or its last")
+    e.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override a config field of the written model, e.g. "
+                        "inference.fast_variation=0.01 (not its parameter layout)")
     return parser
 
 
 def _export(args: argparse.Namespace) -> None:
-    from jaxnormals import inference, predict  # imports JAX: only when needed
+    from jaxnormals import config, inference, predict  # imports JAX: only when needed
 
     target = os.path.realpath(args.output)
     if any(os.path.realpath(r) == target for r in args.runs):
@@ -126,6 +133,12 @@ def _export(args: argparse.Namespace) -> None:
     models = [inference.load_model(r, which=args.which) for r in args.runs]
     model = models[0] if len(models) == 1 else inference.average_models(
         models, name=os.path.basename(os.path.normpath(args.output)))
+    if args.set:
+        changed = config.validate(config.override(model.config, args.set))
+        if not config.same_network(changed.model, model.config.model):
+            raise InputError(f"--set {' '.join(args.set)} changes the network's parameters; "
+                             "only patch, compute and inference fields may change on export")
+        model = inference.Model(changed, model.variables, model.name)
     out = predict.export_model(model, args.output)
     print(f"{out}: {'average of ' if len(models) > 1 else ''}{', '.join(args.runs)}")
 
@@ -137,14 +150,15 @@ def _predict(args: argparse.Namespace) -> None:
         args.input, args.output, model=args.ckpt, scales=args.scales, orient=args.orient,
         viewpoint=args.viewpoint, k=args.k, batch_size=args.batch_size, seed=args.seed,
         chunk_size=args.chunk_size, radius=args.radius, neighbours=args.neighbours,
-        progress=not (args.no_progress or args.quiet))
+        fast_variation=args.fast_variation, progress=not (args.no_progress or args.quiet))
     hood = summary["neighbourhood"]
     for warning in hood["warnings"]:
         print(f"warning: {args.input}: {warning}", file=sys.stderr)
     if not args.quiet:
         print(f"{args.input}: patches {hood['rule']} (median radius "
               f"{', '.join(f'{r:.4g}' for r in hood['radii'])} in the cloud's units, "
-              f"{', '.join(map(str, hood['points']))} points)")
+              f"{', '.join(map(str, hood['points']))} points); fast path on "
+              f"{hood.get('fast_share', 0.0):.1%} of the points")
         print(f"{args.output}: {summary['points']} points, model {summary['model']} "
               f"(scales {', '.join(map(str, summary['scales']))}), "
               f"{summary['seconds']:.1f} s, {summary['points_per_second']:.0f} points/s")

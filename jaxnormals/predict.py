@@ -336,7 +336,8 @@ def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, 
                  viewpoint: Sequence[float] | None = None, k: int = 10,
                  batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
                  chunk_size: int | None = 100_000, radius: float | None = None,
-                 neighbours: int | None = None, progress: bool = False) -> dict[str, Any]:
+                 neighbours: int | None = None, fast_variation: float | None = None,
+                 progress: bool = False) -> dict[str, Any]:
     """Reads a cloud, predicts its normals and writes the cloud with them.
 
     Formats by extension (see `io.read_cloud` / `io.write_cloud`): ``.ply`` (adds nx ny nz
@@ -350,7 +351,8 @@ def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, 
       model: a `Model`, a run-folder path, or None for the shipped weights.
       scales: the patch scales expected, or None; must equal the model's.
       orient, viewpoint, k: see `orient_normals`.
-      batch_size, seed, chunk_size, radius, neighbours, progress: see `predict_normals`.
+      batch_size, seed, chunk_size, radius, neighbours, fast_variation, progress: see
+        `predict_normals`.
     Returns:
       a summary dict: points, model, scales, seconds, points_per_second, neighbourhood
       (`neighbourhood_summary`: the rule, radii and patch sizes used, warnings).
@@ -368,7 +370,8 @@ def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, 
     used: dict[str, Any] = {}
     normals = predict_normals(m, cloud.points, batch_size=batch_size, seed=seed,
                               chunk_size=chunk_size, radius=radius, neighbours=neighbours,
-                              progress=progress, name=input_path, summary=used)
+                              fast_variation=fast_variation, progress=progress,
+                              name=input_path, summary=used)
     normals = orient_normals(cloud.points, normals, orient=orient, viewpoint=viewpoint, k=k)
     seconds = time.perf_counter() - start
     io.write_cloud(output_path, cloud.points, normals)

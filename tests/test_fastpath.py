@@ -63,3 +63,19 @@ def test_surface_variation_is_zero_on_a_plane_and_one_third_for_isotropic_noise(
     blob = rng.standard_normal((20000, 3))
     _, variation = baselines.pca_with_variation(blob, np.arange(200), k=256)
     assert 0.2 < np.median(variation) <= 1 / 3
+
+
+def test_export_sets_the_fast_threshold_but_not_the_parameter_layout(tiny_knn, tmp_path, capsys):
+    from jaxnormals import cli
+    from jaxnormals.inference import load_model
+
+    run = predict.export_model(tiny_knn, tmp_path / "run")
+    assert cli.main(["export", str(run), "-o", str(tmp_path / "out"),
+                     "--set", "inference.fast_variation=0.01"]) == 0
+    out = load_model(tmp_path / "out")
+    assert out.config.inference.fast_variation == 0.01
+    assert out.config.model == tiny_knn.config.model
+    assert cli.main(["export", str(run), "-o", str(tmp_path / "bad"),
+                     "--set", "model.head_widths=8"]) == 2
+    assert "changes the network's parameters" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
