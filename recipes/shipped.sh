@@ -1,0 +1,59 @@
+#!/usr/bin/env bash
+# The shipped model (jaxnormals/weights/default), from a clean clone, in one command:
+#
+#     bash recipes/shipped.sh            # MESHES=../shared/meshes/train by default
+#
+# Resumable: each step is skipped when its output is complete (a dataset folder with its
+# completion marker, a run folder with its final checkpoint), and an interrupted training
+# run continues with --resume. Stage 9 starts from the stage-8 weights of the bbox lineage
+# (jaxnormals/weights/bbox-v1, made by the earlier recipe in MODEL_CARD.md) and fine-tunes
+# them with knn patches on clouds at many densities and scene scale.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+MESHES=${MESHES:-../shared/meshes/train}
+DATA=${DATA:-data}
+RUNS=${RUNS:-runs}
+D="python -m jaxnormals.datasets"
+
+done_dataset() { [ -f "$1/.jaxnormals-dataset.json" ]; }
+
+# 1. Datasets (about 3 minutes): the built-in shapes, the 33 meshes at 100k (with a crop of
+#    each training mesh), 25k, 10k and 5k points, furnished rooms (train / validation / test
+#    meshes), and the held-back 100k clouds with 20 far stray points each.
+done_dataset $DATA/builtin || $D builtin --out $DATA/builtin
+done_dataset $DATA/m100k || $D meshes --meshes $MESHES --out $DATA/m100k --crops 1 --seed 0
+done_dataset $DATA/m25k || $D meshes --meshes $MESHES --out $DATA/m25k --num-points 25000 \
+    --size-tag 25k --seed 1
+done_dataset $DATA/m10k || $D meshes --meshes $MESHES --out $DATA/m10k --num-points 10000 \
+    --size-tag 10k --seed 2
+done_dataset $DATA/m5k || $D meshes --meshes $MESHES --out $DATA/m5k --num-points 5000 \
+    --size-tag 5k --splits train validation --seed 3
+done_dataset $DATA/scenes-train || $D scenes --meshes $MESHES --out $DATA/scenes-train \
+    --split train --count 8 --seed 0
+done_dataset $DATA/scenes-val || $D scenes --meshes $MESHES --out $DATA/scenes-val \
+    --split validation --count 2 --seed 1
+done_dataset $DATA/scenes-test || $D scenes --meshes $MESHES --out $DATA/scenes-test \
+    --split test --count 3 --seed 2
+done_dataset $DATA/m100k-strays || $D strays --data $DATA/m100k --out $DATA/m100k-strays --count 20
+done_dataset $DATA/varied || $D merge --out $DATA/varied $DATA/builtin $DATA/m100k $DATA/m25k \
+    $DATA/m10k $DATA/m5k $DATA/scenes-train $DATA/scenes-val
+
+# 2. Stage 9: fine-tune with knn patches (256 and 455 neighbours, K = 256 points per patch).
+train() {  # train RUN ARGS...: runs, resumes, or skips a finished run
+    local run=$1; shift
+    if [ -f "$RUNS/$run/finished" ]; then return; fi
+    local resume=()
+    [ -d "$RUNS/$run/checkpoints/last" ] && resume=(--resume)
+    python train.py --config configs/cpu.py --scales 0.03,0.04 --data $DATA/varied \
+        --workdir "$RUNS/$run" "${resume[@]}" "$@"
+    touch "$RUNS/$run/finished"
+}
+train knn1 --init-from jaxnormals/weights/bbox-v1 --set model.neighbourhood=knn \
+    --set model.num_points=256 --set train.normal_loss=squared --set train.learning_rate=3e-4 \
+    --set train.epochs=6 --set data.patches_per_shape=100
+
+# 3. The fast path's threshold, chosen on the validation clouds, written with the weights.
+THRESHOLD=$(python bench/tune_fast_path.py --ckpt $RUNS/knn1 --data $DATA/varied \
+    | tail -1 | python -c "import json, sys; print(json.load(sys.stdin)['chosen_threshold'])")
+jaxnormals export $RUNS/knn1 -o jaxnormals/weights/default --set inference.fast_variation=$THRESHOLD
+echo "shipped: jaxnormals/weights/default (fast path threshold $THRESHOLD)"
