@@ -67,7 +67,7 @@ def _csv(text: str, flag: str, cast: type = int) -> tuple:
 
 def run(args: argparse.Namespace) -> int:
     """Runs the evaluation described by parsed arguments; returns the exit code."""
-    from jaxnormals import baselines, evaluation, metrics
+    from jaxnormals import baselines, evaluation
     from jaxnormals.datasets import ensure_builtin
 
     if args.baselines_only and args.ckpt:
@@ -114,12 +114,12 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress, resume=not args.recompute)
     print("Angle RMSE (degrees), PCPNet protocol")
     if res.table and any(res.table.values()):
-        print(metrics.format_table(res.table))
+        print(evaluation.format_table(res.table))
     else:
         print("(no error computed: no evaluated cloud has ground-truth normals)")
     if res.plane_accuracy:
         print("Main-plane classification accuracy (%)")
-        print(metrics.format_table({n: {c: 100 * v for c, v in t.items()}
+        print(evaluation.format_table({n: {c: 100 * v for c, v in t.items()}
                                     for n, t in res.plane_accuracy.items()}))
     print(f"results in {out}/ (results.md, results.json, index.md, per_cloud/); "
           f"{time.perf_counter() - start:.1f} s")

@@ -3,33 +3,26 @@
 Per test cloud the error at each evaluated point is ``degrees(arccos(|<n, n_hat>|))`` with
 both normals normalised; the cloud's score is the RMSE of those angles; a category's score
 is the mean of its clouds' RMSE; ``Average`` is the mean of the category scores present.
-Tables are written as ``results.json`` (machine-readable) and ``results.md`` (Markdown).
+These are the numbers only; `jaxnormals.evaluation.reports` formats and writes the tables.
 """
 
 from __future__ import annotations
 
-import json
-import math
-import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
 from jaxnormals.errors import InputError
-from jaxnormals.io import atomic_write
 
 __all__ = [
     "AVERAGE",
     "CATEGORY_ORDER",
     "angle_errors_deg",
     "category_table",
-    "format_table",
-    "markdown_table",
+    "ordered_categories",
     "pgp",
     "plane_accuracy",
-    "results_json",
     "rmse_deg",
-    "write_results",
 ]
 
 #: The benchmark's test categories, in table order (same names as the PCPNet dataset module).
@@ -122,7 +115,9 @@ def plane_accuracy(logits, labels) -> float:
     return float(np.mean((lg > 0) == (lb > 0.5)))
 
 
-def _ordered_categories(names) -> list[str]:
+def ordered_categories(names: Iterable[str]) -> list[str]:
+    """Category names in table order: ``CATEGORY_ORDER`` first, then the others as given
+    (without ``Average`` and repeats)."""
     names = list(dict.fromkeys(names))
     known = [c for c in CATEGORY_ORDER if c in names]
     return known + [c for c in names if c not in CATEGORY_ORDER and c != AVERAGE]
@@ -151,105 +146,10 @@ def category_table(per_cloud_rmse: Mapping[str, float],
                                            if len(missing) > 10 else "")
         raise InputError(f"{len(missing)} cloud(s) have no result: {shown}")
     table: dict[str, float] = {}
-    for cat in _ordered_categories(categories):
+    for cat in ordered_categories(categories):
         clouds = list(categories[cat])
         if clouds:
             table[cat] = float(np.mean([float(per_cloud_rmse[c]) for c in clouds]))
     if table:
         table[AVERAGE] = float(np.mean(list(table.values())))
     return table
-
-
-def results_json(methods: Mapping[str, Mapping[str, float]]) -> dict:
-    """The results document: ``{"methods": {NAME: {"No noise": x, ..., "Average": x}}}``.
-
-    Args:
-      methods: method name -> category table (as returned by ``category_table``), degrees.
-
-    Returns:
-      JSON-serialisable dict; each method's keys in ``CATEGORY_ORDER`` then ``Average``.
-    """
-    out = {}
-    for name, table in methods.items():
-        row = {c: float(table[c]) for c in _ordered_categories(table)}
-        if AVERAGE in table:
-            row[AVERAGE] = float(table[AVERAGE])
-        out[str(name)] = row
-    return {"methods": out}
-
-
-def _rows(methods: Mapping[str, Mapping[str, float]]) -> list[str]:
-    rows = _ordered_categories(c for t in methods.values() for c in t)
-    if any(AVERAGE in t for t in methods.values()):
-        rows.append(AVERAGE)
-    return rows
-
-
-def _cell(table: Mapping[str, float], row: str) -> str:
-    v = table.get(row)
-    return "-" if v is None or not math.isfinite(float(v)) else f"{float(v):.2f}"
-
-
-def markdown_table(methods: Mapping[str, Mapping[str, float]]) -> str:
-    """Markdown table: one column per method, rows in ``CATEGORY_ORDER`` then ``Average``.
-
-    Args:
-      methods: method name -> category table, degrees.
-
-    Returns:
-      str, values with 2 decimals, ``-`` where a method lacks a category.
-    """
-    names = list(methods)
-    lines = ["| Category | " + " | ".join(names) + " |",
-             "|---|" + "---:|" * len(names)]
-    for row in _rows(methods):
-        cells = [_cell(methods[n], row) for n in names]
-        label = f"**{row}**" if row == AVERAGE else row
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def format_table(methods: Mapping[str, Mapping[str, float]]) -> str:
-    """The same table as aligned plain text, for the terminal.
-
-    Args:
-      methods: method name -> category table, degrees.
-
-    Returns:
-      str, one line per row, right-aligned columns of 2-decimal values.
-    """
-    names = list(methods)
-    rows = _rows(methods)
-    grid = [["Category", *names]] + [[r, *(_cell(methods[n], r) for n in names)] for r in rows]
-    widths = [max(len(line[i]) for line in grid) for i in range(len(grid[0]))]
-    out = []
-    for li, line in enumerate(grid):
-        out.append("  ".join([line[0].ljust(widths[0])]
-                             + [c.rjust(w) for c, w in zip(line[1:], widths[1:], strict=True)]))
-        if li == 0:
-            out.append("  ".join("-" * w for w in widths))
-    return "\n".join(out) + "\n"
-
-
-def write_results(out_dir: str | os.PathLike, methods: Mapping[str, Mapping[str, float]], *,
-                  extra_md: str = "") -> tuple[str, str]:
-    """Write ``results.json`` and ``results.md`` into ``out_dir`` (created), each atomically.
-
-    Args:
-      out_dir: folder to write into.
-      methods: method name -> category table, degrees.
-      extra_md: Markdown appended after the table (notes, settings).
-
-    Returns:
-      (json path, markdown path).
-    """
-    out_dir = os.fspath(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
-    jpath = os.path.join(out_dir, "results.json")
-    mpath = os.path.join(out_dir, "results.md")
-    atomic_write(jpath, (json.dumps(results_json(methods), indent=2) + "\n").encode())
-    md = "# Angle RMSE (degrees), PCPNet protocol\n\n" + markdown_table(methods)
-    if extra_md:
-        md += "\n" + extra_md.rstrip("\n") + "\n"
-    atomic_write(mpath, md.encode())
-    return jpath, mpath

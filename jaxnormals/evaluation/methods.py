@@ -1,0 +1,250 @@
+"""Evaluation methods: a trained model or a classical baseline, and the cloud they run on.
+
+A *method* maps a test cloud (an :class:`EvalCloud`: the cloud, its evaluated points and a
+shared cKDTree with a kNN cache) to a :class:`MethodOutput` at those points.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import re
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from jaxnormals import baselines
+from jaxnormals.errors import ConfigError
+from jaxnormals.io import PointCloud
+
+__all__ = [
+    "BASELINE_KINDS",
+    "EvalCloud",
+    "Method",
+    "MethodOutput",
+    "baseline_method",
+    "model_method",
+    "slugify",
+]
+
+#: Baseline names accepted by :func:`baseline_method` -> their display names.
+BASELINE_KINDS: dict[str, str] = {"pca": "PCA", "jet": "Jet"}
+#: Above this many evaluated points per cloud, plane labels are not requested from a model
+#: (their (M, S, K) arrays would not fit comfortably in memory).
+MAX_PLANE_POINTS = 20_000
+#: Largest kNN index array (M * k entries) an EvalCloud keeps for the baseline sweep.
+MAX_KNN_CACHE = 4_000_000
+
+
+@dataclasses.dataclass(frozen=True)
+class MethodOutput:
+    """What a method predicts on one cloud's M evaluated points.
+
+    Attributes:
+      normals: (M, 3) float unoriented normals (normalised when written).
+      selected_scale: (M,) int index of the scale the gate picked, or None (single-scale
+        models and baselines).
+      point_logits: (M, S, K) float main-plane logits of each patch point, or None.
+      plane_labels: (M, S, K) {0, 1} LPFC labels of the same patch points, or None.
+    """
+
+    normals: np.ndarray
+    selected_scale: np.ndarray | None = None
+    point_logits: np.ndarray | None = None
+    plane_labels: np.ndarray | None = None
+
+
+class EvalCloud:
+    """One test cloud with its evaluated point indices and a lazily built, shared cKDTree.
+
+    Args:
+      cloud: the PointCloud (points (N, 3) float32, normals (N, 3) | None).
+      query_indices: (M,) int64 indices of the evaluated points.
+    """
+
+    def __init__(self, cloud: PointCloud, query_indices: np.ndarray):
+        self.cloud = cloud
+        self.query_indices = np.asarray(query_indices, dtype=np.int64)
+
+    @functools.cached_property
+    def tree(self) -> cKDTree:
+        """``cKDTree`` of all the cloud's points, built on first use and then shared."""
+        return cKDTree(np.asarray(self.cloud.points, dtype=np.float64))
+
+    def knn(self, k: int, *, workers: int = -1) -> np.ndarray | None:
+        """(M, >= k) int kNN indices of the evaluated points, nearest first, or None.
+
+        The largest query made so far is kept and its first columns reused, so a sweep
+        that asks for its largest k first queries the tree once. None (the caller queries
+        itself) when M * k exceeds ``MAX_KNN_CACHE`` indices.
+        """
+        cached = self.__dict__.get("_knn")
+        if cached is not None and cached.shape[1] >= k:
+            return cached
+        m = self.query_indices.size
+        if m * k > MAX_KNN_CACHE or k > self.cloud.points.shape[0]:
+            return None
+        _, idx = self.tree.query(self.cloud.points[self.query_indices], k=k, workers=workers)
+        self.__dict__["_knn"] = idx.reshape(m, k)
+        return self.__dict__["_knn"]
+
+
+#: plane_patches(cloud, center_indices (P,), seed) -> (patches (P, K, 3), predicted (P, K),
+#: labels (P, K), radius): a few patches for the plane-classification picture.
+PlanePatches = Callable[[EvalCloud, np.ndarray, int], tuple[np.ndarray, np.ndarray,
+                                                             np.ndarray, float]]
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """A named normal estimator.
+
+    Attributes:
+      name: display name (table column), e.g. ``"PCA (k=64)"`` or a run folder's name.
+      predict: ``predict(EvalCloud) -> MethodOutput``.
+      fingerprint: JSON-able description of what produces the predictions (model path,
+        k, ...); a saved per-cloud result is reused only if it matches.
+      scales: the S patch radii of a multi-scale model (for the scale histograms), or None.
+      plane_classifier: whether the method's plane logits are meaningful.
+      plane_patches: optional, for the plane-classification picture (see ``PlanePatches``).
+    """
+
+    name: str
+    predict: Callable[[EvalCloud], MethodOutput]
+    fingerprint: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    scales: tuple[float, ...] | None = None
+    plane_classifier: bool = False
+    plane_patches: PlanePatches | None = None
+
+    @property
+    def slug(self) -> str:
+        """File-system-safe folder name of the method."""
+        return slugify(self.name)
+
+
+def slugify(name: str) -> str:
+    """``"PCA (k=64)"`` -> ``"pca_k64"``: lower case, runs of other characters -> ``_``."""
+    s = re.sub(r"[^a-z0-9.+-]+", "_", name.lower().replace("=", "")).strip("_.")
+    return s or "method"
+
+
+def baseline_method(kind: str, *, k: int, order: int = 2, workers: int = -1) -> Method:
+    """A classical baseline at a fixed neighbourhood size.
+
+    Args:
+      kind: ``"pca"`` (Hoppe et al.) or ``"jet"`` (Cazals & Pouget, polynomial of `order`).
+      k: neighbourhood size in points (query point included); clamped to the cloud's N.
+      order: jet order (2 = the benchmark's).
+      workers: threads of the kNN queries (-1 = all cores).
+
+    Returns:
+      Method named e.g. ``"PCA (k=64)"``.
+
+    Raises:
+      ConfigError: unknown kind.
+    """
+    kind = kind.strip().lower()
+    if kind not in BASELINE_KINDS:
+        raise ConfigError(f"unknown baseline {kind!r}; choose from {', '.join(BASELINE_KINDS)}")
+    k = int(k)
+
+    def predict(ec: EvalCloud) -> MethodOutput:
+        kk = min(k, ec.cloud.points.shape[0])
+        common = dict(k=kk, tree=ec.tree, neighbours=ec.knn(kk, workers=workers),
+                      workers=workers, source=ec.cloud.name)
+        if kind == "pca":
+            n = baselines.pca_normals(ec.cloud.points, ec.query_indices, **common)
+        else:
+            n = baselines.jet_normals(ec.cloud.points, ec.query_indices, order=order, **common)
+        return MethodOutput(normals=n)
+
+    fp = {"baseline": kind, "k": k} | ({"order": order} if kind == "jet" else {})
+    return Method(name=f"{BASELINE_KINDS[kind]} (k={k})", predict=predict, fingerprint=fp)
+
+
+def model_method(model: Any, *, name: str | None = None, source: str | os.PathLike | None = None,
+                 batch_size: int = 64, seed: int = 0) -> Method:
+    """A trained (or random) :class:`jaxnormals.inference.Model` as a method.
+
+    Predictions come from ``jaxnormals.inference.predict_cloud``; the cloud's ground-truth
+    normals are passed along (when it has them and M <= ``MAX_PLANE_POINTS``) so that the
+    LPFC labels and point logits come back for the plane-classification accuracy.
+
+    Args:
+      model: a ``jaxnormals.inference.Model`` (``.config``, ``.variables``, ``.name``).
+      name: display name; default ``model.name``.
+      source: the checkpoint path it was loaded from (part of the resume fingerprint).
+      batch_size: patches per forward pass.
+      seed: seed of the random patch subsets.
+
+    Returns:
+      Method with the model's scales (multi-scale) and plane classifier flag.
+    """
+    from jaxnormals import inference  # deferred: importing JAX is not needed for baselines
+
+    mc = model.config.model
+    name = name or str(getattr(model, "name", None) or "model")
+
+    def predict(ec: EvalCloud) -> MethodOutput:
+        gt = ec.cloud.normals
+        if gt is not None and ec.query_indices.size > MAX_PLANE_POINTS:
+            gt = None
+        pred = inference.predict_cloud(model, ec.cloud.points, ec.query_indices,
+                                       batch_size=batch_size, seed=seed, normals=gt)
+        sel = getattr(pred, "selected_scale", None)
+        return MethodOutput(normals=np.asarray(pred.normals),
+                            selected_scale=None if sel is None else np.asarray(sel),
+                            point_logits=_maybe(getattr(pred, "point_logits", None)),
+                            plane_labels=_maybe(getattr(pred, "plane_labels", None)))
+
+    @functools.cache
+    def logits_fn():
+        import jax
+
+        from jaxnormals import nets
+        from jaxnormals.inference import inference_chunk
+
+        chunk = inference_chunk(mc)
+        return jax.jit(lambda v, p: nets.apply(v, p, config=mc, chunk_size=chunk)[1][
+            "point_logits"])
+
+    def plane_patches(ec: EvalCloud, centres: np.ndarray, pseed: int):
+        from jaxnormals.sampling import PatchSampler
+
+        sampler = PatchSampler.for_model(model.config, ec.cloud.points, ec.cloud.normals,
+                                         name=ec.cloud.name)
+        batch = sampler.sample(centres, np.random.default_rng(pseed))
+        logits = np.asarray(logits_fn()(model.variables, batch.patches))
+        s = 0  # the smallest radius, where the main plane matters most
+        return (batch.patches[:, s], logits[:, s] > 0, batch.plane_labels[:, s] > 0.5,
+                float(mc.scales[s]))
+
+    fp = {"model": name, "path": "" if source is None else os.path.abspath(source),
+          "variables_sha1": _digest(model.variables),
+          "scales": list(mc.scales), "num_points": int(mc.num_points),
+          "batch_size": int(batch_size), "seed": int(seed)}
+    has_classifier = bool(getattr(mc, "plane_classifier", True))
+    return Method(name=name, predict=predict, fingerprint=fp,
+                  scales=tuple(float(s) for s in mc.scales) if len(mc.scales) > 1 else None,
+                  plane_classifier=has_classifier,
+                  plane_patches=plane_patches if has_classifier else None)
+
+
+def _digest(tree: Any) -> str:
+    """SHA-1 of every array leaf of a pytree (so resumed results match the exact weights)."""
+    import hashlib
+
+    import jax
+
+    h = hashlib.sha1()
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        h.update(jax.tree_util.keystr(path).encode())
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return h.hexdigest()
+
+
+def _maybe(a) -> np.ndarray | None:
+    return None if a is None else np.asarray(a)
