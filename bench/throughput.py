@@ -59,7 +59,7 @@ from sampler import patches_per_s as sampler_rate  # noqa: E402
 
 from jaxnormals import nets  # noqa: E402
 from jaxnormals.config import Config, ModelConfig, TrainConfig, load_preset  # noqa: E402
-from jaxnormals.inference import predict_cloud, random_model  # noqa: E402
+from jaxnormals.inference import predict, random_model  # noqa: E402
 from jaxnormals.sampling import PatchBatch, PatchSampler, TrainBatches, prefetch  # noqa: E402
 from jaxnormals.training import create_train_state, device_batch, make_train_step  # noqa: E402
 
@@ -187,9 +187,8 @@ def parse_layouts(text: str) -> list[tuple[int, int | None]]:
 def step_with_loader(config: Config, *, steps: int, points: np.ndarray,
                      normals: np.ndarray) -> tuple[float, float]:
     """(ms per step with a fixed device batch, ms per step fed by TrainBatches + prefetch)."""
-    mc, t = config.model, config.train
-    samplers = [PatchSampler(points, normals, scales=mc.scales, num_points=mc.num_points,
-                             name="sphere")]
+    t = config.train
+    samplers = [PatchSampler.for_model(config, points, normals, name="sphere")]
     state = create_train_state(config, jax.random.key(0))
     step = make_train_step(config)
     fixed = random_batch(config, t.batch_size)
@@ -265,9 +264,9 @@ def main(argv: list[str] | None = None) -> None:
     if "predict" not in skip:
         model = random_model(cpu)
         query = np.random.default_rng(0).permutation(len(points))[:args.predict_points]
-        predict_cloud(model, points, query[:args.predict_batch], batch_size=args.predict_batch)
+        predict(model, points, query[:args.predict_batch], batch_size=args.predict_batch)
         t0 = time.perf_counter()
-        predict_cloud(model, points, query, batch_size=args.predict_batch)
+        predict(model, points, query, batch_size=args.predict_batch)
         rate = query.size / (time.perf_counter() - t0)
         emit("predict_points_per_s", "cpu", rate, "points/s", None,
              seconds_for_100k=round(1e5 / rate, 1), peak_rss_mb=round(peak_rss_mb(), 1),

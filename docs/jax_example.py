@@ -8,11 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxnormals import nets
-from jaxnormals.config import Config, ModelConfig, thetas_of
+from jaxnormals.config import Config, ModelConfig
 from jaxnormals.errors import CheckpointError
-from jaxnormals.inference import random_model
-from jaxnormals.predict import load_default_model
-from jaxnormals.sampling import PatchSampler
+from jaxnormals.inference import load_default_model, random_model
 
 try:
     model = load_default_model()          # or jaxnormals.inference.load_model("runs/cpu")
@@ -37,8 +35,7 @@ def predict(variables, patches):
 rng = np.random.default_rng(0)
 points = rng.normal(size=(20_000, 3))
 points /= np.linalg.norm(points, axis=1, keepdims=True)
-sampler = PatchSampler(points, scales=cfg.scales, num_points=cfg.num_points,
-                       thetas=thetas_of(model.config))
+sampler = model.sampler(points)          # a PatchSampler with the model's scales and K
 centres = np.arange(64)
 patches = sampler.patches(centres, rng)   # (64, S, K, 3) float32
 normals = predict(variables, jnp.asarray(patches))

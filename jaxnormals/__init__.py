@@ -3,7 +3,7 @@
 __version__ = "0.1.0"
 
 # Loaded on first use so that `import jaxnormals` does not import JAX.
-_LAZY = {"estimate_normals": "jaxnormals.predict", "load_default_model": "jaxnormals.predict",
+_LAZY = {"estimate_normals": "jaxnormals.predict", "load_default_model": "jaxnormals.inference",
          "orient_mst": "jaxnormals.orientation", "orient_towards": "jaxnormals.orientation"}
 
 __all__ = ["__version__", *_LAZY]

@@ -1,26 +1,69 @@
-"""Using a trained model: load it, and predict normals over whole clouds in batches.
+"""The inference layer: a model and everything done with it.
 
-    model = load_model("runs/cpu-0.05")            # a run folder (or an exported model)
-    pred = predict_cloud(model, points, query_indices)
-    pred.normals                                    # (M, 3) unit, unoriented
+    model = load_model("runs/cpu-0.05")              # a run folder or an exported model
+    model = resolve_model(None)                       # the shipped weights
+    pred = predict(model, points, query_indices)      # a Prediction: named per-point outputs
+    pred.normals                                      # (M, 3) unit, unoriented
+    sampler = model.sampler(points, normals)          # the model's patches of a cloud
+
+Models: `load_model`, `load_default_model`, `resolve_model`, `export_model`, `random_model`,
+`average_models` (a weight average) and `at_radii` (the same networks at other radii).
+`Model.sampler` is the model's `PatchSampler` (`PatchSampler.for_model`, which training
+calls before there is a model, is the one place a sampler is built from a config).
+`predict` is the one prediction loop of the package: evaluation, training's validation and
+the command all call it; `predict_normals` is its checked, chunked form for whole clouds
+(neighbourhood overrides, the fast path) that returns the normals only.
+
+Reproducibility: the query is cut into blocks of ``BLOCK`` consecutive positions and block
+``b`` draws its random patch subsets from ``np.random.default_rng([seed, b])``, so the result
+depends only on ``seed`` and the query order, not on ``batch_size`` nor on where a query is
+split (see `block_batches`); knn patches depend on (seed, the point) alone.
+
+Memory: the cloud and its cKDTree (O(N)), the (M, ...) outputs, and O(batch_size * S * K)
+of patches in flight; nothing of size N * K is ever allocated.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import os
 from collections.abc import Iterator, Sequence
+from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
+from flax import struct
 from tqdm.auto import tqdm
 
 from jaxnormals import baselines, checkpoints, nets
 from jaxnormals.config import Config, same_parameters, validate
-from jaxnormals.errors import InputError
+from jaxnormals.errors import CheckpointError, InputError
 from jaxnormals.sampling import PatchSampler, prefetch
+
+# Query positions per random-number block: block b of a query (positions 128 b ... 128 b
+# + 127) draws its patch subsets from ``np.random.default_rng([seed, b])``.
+BLOCK = 128
+# Patches per network call (sampled together by the background thread) ...
+DEFAULT_BATCH_SIZE = 64
+# ... and per chunk inside the call (nets.apply's chunk_size) for wide networks, whose
+# (batch, K, width) activations overflow the cache: on the 2-core CPU the paper's widths (1024)
+# ran 2.1-2.2x faster in chunks of 8 (`bench/throughput.py`, layout 64/8 vs 64/64); the CPU
+# preset's (256) ran 5-19% slower, and predicting a 100k-point cloud 20% slower, so it is
+# not chunked.
+INFERENCE_CHUNK = 8
+CHUNK_FROM_WIDTH = 512
+# Neighbours of the PCA normal used at isolated points (see `predict`).
+FALLBACK_NEIGHBOURS = 10
+# A patch should hold at least this many distinct points: fewer and the network sees
+# a handful of resampled points (`neighbourhood_summary` warns).
+MIN_PATCH_POINTS = 32
+
+
+# --- the model -----------------------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,6 +77,15 @@ class Model:
     @property
     def scales(self) -> tuple[float, ...]:
         return self.config.model.scales
+
+    def sampler(self, points: np.ndarray, normals: np.ndarray | None = None, *,
+                radius: float | None = None, neighbours: int | None = None,
+                name: str | os.PathLike | None = None) -> PatchSampler:
+        """This model's `PatchSampler` of a cloud: its scales, K, LPFC thresholds and
+        neighbourhood rule, or the rule that `radius` or `neighbours` give the first scale
+        (see `PatchSampler.for_model`)."""
+        return PatchSampler.for_model(self.config, points, normals, radius=radius,
+                                      neighbours=neighbours, name=name)
 
 
 def random_model(config: Config, *, seed: int = 0, name: str = "random") -> Model:
@@ -111,9 +163,60 @@ def load_model(path: str | os.PathLike, *, which: str = "best") -> Model:
     return Model(config, variables, os.path.basename(os.path.normpath(path)))
 
 
-@dataclasses.dataclass(frozen=True)
+def export_model(model: Model, out_dir: str | os.PathLike) -> Path:
+    """Writes a model folder that `load_model` reads: config.json, model_info.json and
+    the variables only (no optimizer state) as checkpoint step 0 under checkpoints/best.
+
+    Args:
+      model: the model to export.
+      out_dir: the destination folder (created; an earlier export there is replaced).
+    Returns:
+      the folder, as a Path.
+    """
+    out = Path(out_dir)
+    checkpoints.write_run_header(out, model.config)
+    paths = checkpoints.run_paths(out)
+    mgr = checkpoints.manager(paths["best"], max_to_keep=1)
+    checkpoints.save(mgr, 0, {"variables": model.variables}, {"exported": True})
+    mgr.close()
+    return out
+
+
+def default_model_path() -> Path:
+    """The folder of the shipped weights: ``jaxnormals/weights/default`` (may be absent)."""
+    return Path(str(resources.files("jaxnormals"))) / "weights" / "default"
+
+
+def load_default_model() -> Model:
+    """Loads the shipped model.
+
+    Raises:
+      CheckpointError: this install has no shipped weights.
+    """
+    path = default_model_path()
+    if not (path / checkpoints.CONFIG_FILE).is_file():
+        raise CheckpointError(f"no shipped weights in this install (looked in {path}); "
+                              f"pass --ckpt RUN (a run folder written by train.py)")
+    return dataclasses.replace(load_model(path), name="default")
+
+
+def resolve_model(model: Model | str | os.PathLike | None) -> Model:
+    """A `Model` from a Model, a run-folder path, or None (the shipped weights)."""
+    if model is None:
+        return load_default_model()
+    if isinstance(model, Model):
+        return model
+    if isinstance(model, str | os.PathLike):
+        return load_model(model)
+    raise TypeError(f"model must be a Model, a run-folder path or None, got {type(model)}")
+
+
+# --- prediction ----------------------------------------------------------------------------
+
+
+@struct.dataclass
 class Prediction:
-    """Per-query-point outputs of `predict_cloud`.
+    """Per-query-point outputs of `predict` (a pytree: the jitted network returns one).
 
     Attributes:
       normals: (M, 3) float32 unit normals (unoriented).
@@ -121,46 +224,33 @@ class Prediction:
       selected_scale: (M,) int32 index of the scale whose normal was taken.
       point_logits: (M, S, K) float32 main-plane logits, when ground truth was given.
       plane_labels: (M, S, K) float32 LPFC labels, when ground truth was given.
+      patches: (M, S, K, 3) float32 the patches the network saw, when asked for.
     """
 
-    normals: np.ndarray
-    scale_weights: np.ndarray
-    selected_scale: np.ndarray
-    point_logits: np.ndarray | None = None
-    plane_labels: np.ndarray | None = None
-
-
-# Query positions per random-number block: block b of a query (positions 128 b ... 128 b
-# + 127) draws its patch subsets from ``np.random.default_rng([seed, b])``.
-BLOCK = 128
-# Patches per network call (sampled together by the background thread) ...
-DEFAULT_BATCH_SIZE = 64
-# ... and per chunk inside the call (nets.apply's chunk_size) for wide networks, whose
-# (batch, K, width) activations overflow the cache: on the 2-core CPU the paper's widths (1024)
-# ran 2.1-2.2x faster in chunks of 8 (`bench/throughput.py`, layout 64/8 vs 64/64); the CPU
-# preset's (256) ran 5-19% slower, and predicting a 100k-point cloud 20% slower, so it is
-# not chunked.
-INFERENCE_CHUNK = 8
-CHUNK_FROM_WIDTH = 512
-# Neighbours of the PCA normal used at isolated points (see `predict_cloud`).
-FALLBACK_NEIGHBOURS = 10
+    normals: Any
+    scale_weights: Any
+    selected_scale: Any
+    point_logits: Any = None
+    plane_labels: Any = None
+    patches: Any = None
 
 
 def inference_chunk(model_config) -> int | None:
-    """The chunk_size `predict_cloud` uses for a model: INFERENCE_CHUNK for wide ones."""
+    """The chunk_size `predict` uses for a model: INFERENCE_CHUNK for wide ones."""
     widest = max(model_config.stn_point_widths[-1], model_config.point_widths_2[-1])
     return INFERENCE_CHUNK if widest >= CHUNK_FROM_WIDTH else None
 
 
 @functools.lru_cache(maxsize=16)
 def _forward(model_config, with_logits: bool):
-    """One compiled inference function per (model config, logits wanted); static shapes."""
+    """One compiled network per (model config, logits wanted): patches -> Prediction."""
+    chunk = inference_chunk(model_config)
 
-    def run(variables, patches):
-        normal, extras = nets.apply(variables, patches, config=model_config,
-                                    chunk_size=inference_chunk(model_config))
-        out = (normal, extras["scale_weights"], extras["selected_scale"])
-        return out + (extras["point_logits"],) if with_logits else out
+    def run(variables, patches) -> Prediction:
+        normals, extras = nets.apply(variables, patches, config=model_config, chunk_size=chunk)
+        return Prediction(normals=normals, scale_weights=extras["scale_weights"],
+                          selected_scale=extras["selected_scale"],
+                          point_logits=extras["point_logits"] if with_logits else None)
 
     return jax.jit(run)
 
@@ -227,12 +317,11 @@ def _check_int(value: Any, what: str, least: int, name: Any) -> int:
     return int(value)
 
 
-def predict_cloud(model: Model, points: np.ndarray, query_indices: np.ndarray | None = None, *,
-                  batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
-                  normals: np.ndarray | None = None,
-                  progress: bool | tqdm = False, name: str | None = None,
-                  block_start: int = 0,
-                  sampler: PatchSampler | None = None) -> Prediction:
+def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None = None, *,
+            normals: np.ndarray | None = None, batch_size: int = DEFAULT_BATCH_SIZE,
+            seed: int = 0, keep_patches: bool = False, progress: bool | tqdm = False,
+            name: str | None = None, block_start: int = 0,
+            sampler: PatchSampler | None = None) -> Prediction:
     """Predicts normals at `query_indices` of a cloud (all points when None).
 
     The one prediction loop of the package: patches are cut block by block (see
@@ -244,20 +333,21 @@ def predict_cloud(model: Model, points: np.ndarray, query_indices: np.ndarray | 
       model: a loaded or random `Model`.
       points: (N, 3) float coordinates (any units: radii are relative to the bbox).
       query_indices: (M,) int indices of the points to estimate, or None for all.
-      batch_size: patches per network call (>= 1).
-      seed: seed of the random patch subsets (>= 0).
       normals: (N, 3) ground-truth normals; when given, main-plane logits and LPFC labels
         are returned too.
+      batch_size: patches per network call (>= 1).
+      seed: seed of the random patch subsets (>= 0).
+      keep_patches: also return the (M, S, K, 3) patches (for pictures: M small).
       progress: show a progress bar with points/s; or a tqdm bar to advance (left open,
         so that one bar spans several calls).
       name: the cloud's name, for messages.
       block_start: the block number of the query's first position (>= 0): a query split
         at multiples of BLOCK, each part predicted with its first block, gives the result
         of the whole query.
-      sampler: a `PatchSampler` of these points (and of `normals` when given) with the
-        model's scales and K, to reuse its trees across calls; built when None.
+      sampler: ``model.sampler(points, normals)`` made earlier, to reuse its trees across
+        calls; built when None.
     Returns:
-      a `Prediction`.
+      a `Prediction` of NumPy arrays.
     Raises:
       InputError: bad points, indices or arguments; a sampler that does not fit.
     """
@@ -267,7 +357,7 @@ def predict_cloud(model: Model, points: np.ndarray, query_indices: np.ndarray | 
     mc = model.config.model
     with_plane = normals is not None
     if sampler is None:
-        sampler = PatchSampler.for_model(model.config, points, normals, name=name)
+        sampler = model.sampler(points, normals, name=name)
     elif (not np.allclose(sampler.scales, mc.scales, rtol=1e-9, atol=0)
           or sampler.num_points != mc.num_points or sampler.num_cloud_points != len(points)
           or (with_plane and not sampler.has_normals)):
@@ -282,31 +372,181 @@ def predict_cloud(model: Model, points: np.ndarray, query_indices: np.ndarray | 
     variables = jax.device_put(model.variables)
     batches = block_batches(sampler, query, batch_size=batch_size, seed=seed,
                             block_start=block_start, with_labels=with_plane)
-    outs: dict[str, list[np.ndarray]] = {"n": [], "w": [], "s": [], "l": [], "y": []}
+    parts: list[Prediction] = []
     own_bar = not isinstance(progress, tqdm)
     bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=name or "predict",
                leave=False) if own_bar else progress
     with prefetch(batches, size=2) as stream:
         for count, patches, labels in stream:
-            got = jax.device_get(forward(variables, patches))
-            for key, value in zip("nwsl", got, strict=False):
-                outs[key].append(value[:count])
-            if with_plane:
-                outs["y"].append(labels[:count])
+            part = jax.device_get(forward(variables, patches)).replace(
+                plane_labels=labels, patches=patches if keep_patches else None)
+            parts.append(jax.tree.map(lambda a, count=count: a[:count], part))
             bar.update(count)
     if own_bar:
         bar.close()
-    cat = {k: np.concatenate(v) if v else None for k, v in outs.items()}
+    pred = jax.tree.map(lambda *a: np.concatenate(a), *parts)
     # A ball holding only its centre (an isolated point: the cloud is sparser than the
     # patch radius) gives an all-zero patch and no normal: use the PCA normal of the
     # point's nearest neighbours there instead.
-    isolated = ~(np.linalg.norm(cat["n"], axis=1) > 0.5)
+    isolated = ~(np.linalg.norm(pred.normals, axis=1) > 0.5)
     if isolated.any():
         if n < 3:
             raise InputError(f"the cloud has {n} points and {int(isolated.sum())} of them "
                              f"are isolated: a normal needs at least 3 points", path=name)
-        cat["n"][isolated] = baselines.pca_normals(
+        pred.normals[isolated] = baselines.pca_normals(
             np.asarray(points), query[isolated], k=min(n, FALLBACK_NEIGHBOURS), source=name)
-    return Prediction(cat["n"].astype(np.float32), cat["w"].astype(np.float32),
-                      cat["s"].astype(np.int32), cat["l"], cat["y"])
+    return pred.replace(normals=pred.normals.astype(np.float32),
+                        scale_weights=pred.scale_weights.astype(np.float32),
+                        selected_scale=pred.selected_scale.astype(np.int32))
 
+
+def check_cloud_geometry(points: np.ndarray, *, name: str | os.PathLike | None = None) -> None:
+    """Raises InputError for clouds that have no normals to estimate.
+
+    Needs at least 3 points, finite coordinates, a non-zero extent, and points not all on
+    one line (fewer points than a patch's K are fine: patches resample with replacement).
+
+    Args:
+      points: (N, 3) float coordinates.
+      name: the file or cloud name, for messages.
+    """
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"points must have shape (N, 3), got {pts.shape}", path=name)
+    n = pts.shape[0]
+    if n < 3:
+        raise InputError(f"a cloud needs at least 3 points to estimate normals, got {n}",
+                         path=name)
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():
+        raise InputError(f"NaN or infinite coordinates in {int((~finite).sum())} points "
+                         f"(first: point {int(np.argmin(finite))}, 0-based)", path=name)
+    pts = pts.astype(np.float64)
+    extent = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
+    if extent <= 0.0:
+        raise InputError("the cloud has zero extent (all points coincide)", path=name)
+    centred = (pts - pts.mean(axis=0)) / extent
+    sv = np.linalg.svd(centred.T @ centred / n, compute_uv=False)
+    if sv[1] <= 1e-12 * sv[0]:
+        raise InputError("all points lie on one line: a normal is undefined", path=name)
+
+
+def neighbourhood_summary(sampler: PatchSampler, *, probe: int = 256) -> dict[str, Any]:
+    """What the sampler's neighbourhood rule gives on its cloud, for the user: the rule, the
+    median patch radius of each scale in the cloud's units and the median number of cloud
+    points a patch is cut from (measured at `probe` fixed random centres), and warnings
+    when the cloud is too small or too sparse for sensible patches.
+
+    Returns:
+      {"rule": str, "radii": [S floats], "points": [S ints], "warnings": [str, ...]}.
+    """
+    n = sampler.num_cloud_points
+    centres = np.random.default_rng(0).choice(n, size=min(n, probe), replace=False)
+    radii = sampler.patch_radii(centres, np.random.default_rng(0))
+    radii = np.median(radii, axis=0)
+    if sampler.neighbours is not None:
+        rule = "knn " + ",".join(map(str, sampler.neighbours))
+        counts = np.asarray(sampler.neighbours)
+    else:
+        rule = ("radius " if sampler.neighbourhood == "bbox" and not np.allclose(
+            sampler.radii, np.asarray(sampler.scales) * sampler.diagonal) else "bbox ")
+        rule += ",".join(f"{r:.4g}" for r in sampler.radii)
+        counts = np.array([np.median(sampler.tree.query_ball_point(
+            sampler.points[centres], r, return_length=True)) for r in sampler.radii])
+    warnings = []
+    if n < 10 * MIN_PATCH_POINTS:
+        warnings.append(f"the cloud has only {n} points: patches span much of it, so "
+                        f"normals are smoothed (a classical estimator may do as well)")
+    if counts.min() < MIN_PATCH_POINTS:
+        warnings.append(f"the smallest patch holds a median {int(counts.min())} points "
+                        f"(fewer than {MIN_PATCH_POINTS}): the cloud is too sparse for this "
+                        f"neighbourhood; pass a larger --radius or --neighbours")
+    return {"rule": rule, "radii": [float(r) for r in radii],
+            "points": [int(c) for c in counts], "warnings": warnings}
+
+
+def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray | None = None,
+                    *, batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
+                    chunk_size: int | None = 100_000, radius: float | None = None,
+                    neighbours: int | None = None, progress: bool = False,
+                    name: str | os.PathLike | None = None,
+                    summary: dict[str, Any] | None = None,
+                    fast_variation: float | None = None) -> np.ndarray:
+    """Unoriented normals at `query_indices` of a cloud, in bounded memory.
+
+    The query is processed `chunk_size` positions at a time (rounded up to a multiple of
+    BLOCK), each chunk by `predict` with its first block number and one
+    shared `PatchSampler`; the network compiles once (the last batch is padded). The output
+    depends only on (`seed`, point order), not on `batch_size` or `chunk_size`.
+    At an isolated point (its smallest patch ball holds no other point, e.g. in a cloud
+    of a few far-apart points) the network has no input; the PCA normal of its
+    FALLBACK_NEIGHBOURS nearest points is returned there instead.
+
+    Args:
+      model: the model.
+      points: (N, 3) float coordinates (any units: patch radii are fractions of the
+        bounding-box diagonal, as in training).
+      query_indices: (M,) int indices of the points to estimate; None for all N.
+      batch_size: patches per network call (>= 1).
+      seed: seed of the random patch subsets (>= 0).
+      chunk_size: query positions per chunk (>= 1), or None for one chunk.
+      radius: an absolute patch radius for the first scale (the cloud's units) instead of
+        the model's neighbourhood rule; the other scales keep their ratio to it.
+      neighbours: the first scale's neighbour count instead of the model's rule (knn
+        patches); the other scales keep their ratio to it.
+      progress: show a tqdm bar with points/s.
+      name: the cloud's file or name, for messages and the bar.
+      summary: a dict that receives `neighbourhood_summary` of the patches used, and
+        ``fast_share``, the fraction of the query given the fast path's normal.
+      fast_variation: the fast path's threshold (see config.InferenceConfig; 0 = the
+        network everywhere), or None for the model's ``config.inference.fast_variation``.
+        Where the network runs, knn models give exactly the normals of the full network.
+    Returns:
+      (M, 3) float32 unit normals (sign arbitrary).
+    Raises:
+      InputError: bad points (see `check_cloud_geometry`), indices or arguments.
+    """
+    check_cloud_geometry(points, name=name)
+    for arg, value in (("batch_size", batch_size), ("chunk_size", chunk_size)):
+        if value is not None and (int(value) != value or value < 1):
+            raise InputError(f"{arg} must be a positive integer, got {value}", path=name)
+    if int(seed) != seed or seed < 0:
+        raise InputError(f"seed must be a non-negative integer, got {seed}", path=name)
+    if radius is not None and not (isinstance(radius, int | float) and 0 < radius < math.inf):
+        raise InputError(f"radius must be a finite number > 0, got {radius}", path=name)
+    sampler = model.sampler(points, radius=radius, neighbours=neighbours, name=name)
+    if summary is not None:
+        summary.update(neighbourhood_summary(sampler))
+    n = sampler.num_cloud_points
+    query = np.arange(n) if query_indices is None else np.asarray(query_indices)
+    if query.ndim != 1 or query.size == 0:
+        raise InputError(f"query_indices must be a non-empty 1-D index array, got shape "
+                         f"{query.shape}", path=name)
+    chunk = query.size if chunk_size is None else int(chunk_size)
+    chunk = max(BLOCK, math.ceil(chunk / BLOCK) * BLOCK)
+    label = None if name is None else os.fspath(name)
+    out = np.empty((query.size, 3), dtype=np.float32)
+    inference = model.config.inference
+    threshold = inference.fast_variation if fast_variation is None else float(fast_variation)
+    if not 0 <= threshold <= 1 / 3:
+        raise InputError(f"fast_variation must be in [0, 1/3], got {threshold}", path=name)
+    bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=label or "predict",
+               smoothing=0.05)
+    positions = np.arange(query.size)
+    if threshold > 0 and n >= inference.fast_neighbours:
+        fast_normals, variation = baselines.pca_with_variation(
+            sampler.points, query, k=inference.fast_neighbours, tree=sampler.tree, workers=-1,
+            source=name)
+        flat = variation < threshold
+        out[flat] = fast_normals[flat]
+        positions = np.flatnonzero(~flat)
+        bar.update(int(flat.sum()))
+    if summary is not None:
+        summary["fast_share"] = 1.0 - positions.size / query.size
+    for start in range(0, positions.size, chunk):
+        part = positions[start:start + chunk]
+        out[part] = predict(
+            model, points, query[part], batch_size=batch_size, seed=seed,
+            progress=bar, name=label, block_start=start // BLOCK, sampler=sampler).normals
+    bar.close()
+    return out

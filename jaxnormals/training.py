@@ -31,7 +31,7 @@ from jaxnormals import checkpoints, nets
 from jaxnormals.config import Config, same_network, same_parameters, validate
 from jaxnormals.datasets import pcpnet
 from jaxnormals.errors import CheckpointError, ConfigError, JaxNormalsError
-from jaxnormals.inference import Model, predict_cloud
+from jaxnormals.inference import Model, predict
 from jaxnormals.losses import multitask_loss
 from jaxnormals.metrics import rmse_deg
 from jaxnormals.sampling import PatchBatch, PatchSampler, TrainBatches, prefetch
@@ -188,7 +188,7 @@ def validation_rmse(model: Model, clouds, *, points_per_cloud: int, seed: int = 
         query = cloud.pidx if cloud.pidx is not None else np.arange(len(cloud.points))
         if points_per_cloud > 0:
             query = query[:points_per_cloud]
-        pred = predict_cloud(model, cloud.points, query, seed=seed, name=cloud.name)
+        pred = predict(model, cloud.points, query, seed=seed, name=cloud.name)
         values.append(rmse_deg(pred.normals, cloud.normals[query]))
     return float(np.mean(values))
 

@@ -1,11 +1,14 @@
-"""Shared fixtures: tiny model configs and synthetic patch batches."""
+"""Shared fixtures: tiny model configs and models, synthetic clouds and patch batches."""
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from jaxnormals.config import ModelConfig
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 TINY_WIDTHS = dict(stn_point_widths=(16, 32), stn_fc_widths=(32,), point_widths_1=(16, 16),
                    point_widths_2=(32, 64), classifier_widths=(32, 16), head_widths=(32,),
@@ -37,3 +40,26 @@ def plane_patches(rng: np.random.Generator, batch: int, scales: int, points: int
     patches = ab[..., :1] * u[:, None, None] + ab[..., 1:] * v[:, None, None]
     patches += 0.01 * rng.normal(size=patches.shape)
     return patches.astype(np.float32), normals.astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """An untrained model of configs/tiny.py (one scale 0.05, K = 64)."""
+    from jaxnormals.config import load_preset
+    from jaxnormals.inference import random_model
+
+    return random_model(load_preset(CONFIGS / "tiny.py"), seed=0)
+
+
+@pytest.fixture(scope="module")
+def exported(tiny, tmp_path_factory):
+    """`tiny` exported to a model folder (a Path)."""
+    from jaxnormals.inference import export_model
+
+    return export_model(tiny, tmp_path_factory.mktemp("model") / "tiny")
+
+
+def unit_sphere(n: int, seed: int = 0) -> np.ndarray:
+    """(n, 3) float32 points uniform on the unit sphere (each is its own outward normal)."""
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    return (p / np.linalg.norm(p, axis=1, keepdims=True)).astype(np.float32)

@@ -55,7 +55,7 @@ def isolated(points: np.ndarray, scale: float) -> np.ndarray:
 
 def assert_unit_except_isolated(normals: np.ndarray, points: np.ndarray, scale: float) -> None:
     """Finite normals, unit everywhere but at isolated points, which get zero (the known
-    predict_cloud bug, see test_isolated_point_gets_a_unit_normal)."""
+    predict bug, see test_isolated_point_gets_a_unit_normal)."""
     assert normals.shape == points.shape and np.isfinite(normals).all()
     length = np.linalg.norm(normals, axis=1)
     lonely = isolated(points, scale)
@@ -96,7 +96,7 @@ def test_degenerate_clouds_give_unit_normals_or_a_clear_error(model, case):
         assert (np.linalg.norm(patches, axis=-1) <= 1 + 1e-5).all()
     # The networks through both entry points.
     try:
-        pred = inference.predict_cloud(model, points, batch_size=BATCH, name=case)
+        pred = inference.predict(model, points, batch_size=BATCH, name=case)
     except InputError as exc:
         assert case in ("all_equal", "two_points"), exc
         if case == "two_points":
@@ -116,11 +116,11 @@ def test_isolated_point_gets_a_unit_normal(model):
     for case in ("far_outlier", "smaller_than_a_patch"):
         points = DEGENERATE[case]()
         assert isolated(points, model.config.model.scales[0]).any()
-        pred = inference.predict_cloud(model, points, batch_size=BATCH)
+        pred = inference.predict(model, points, batch_size=BATCH)
         assert_unit(pred.normals, points.shape[0])
     # Two points span no plane: a clear error, not a made-up normal.
     with pytest.raises(InputError, match="at least 3 points"):
-        inference.predict_cloud(model, DEGENERATE["two_points"](), batch_size=BATCH)
+        inference.predict(model, DEGENERATE["two_points"](), batch_size=BATCH)
 
 
 @pytest.mark.parametrize("cloud", [plane_cloud, sphere_cloud])
@@ -129,7 +129,7 @@ def test_scaled_and_translated_cloud_gives_the_same_normals(model, cloud):
     moved = 1000.0 * points + np.array([123.0, -4567.0, 89.0])
     lonely = isolated(points, model.config.model.scales[0])
     np.testing.assert_array_equal(lonely, isolated(moved, model.config.model.scales[0]))
-    for fn in (lambda p: inference.predict_cloud(model, p, batch_size=BATCH, seed=5).normals,
+    for fn in (lambda p: inference.predict(model, p, batch_size=BATCH, seed=5).normals,
                lambda p: predict.estimate_normals(p, model=model, batch_size=BATCH, seed=5)):
         a, b = fn(points), fn(moved)
         assert_unit(a[~lonely], int((~lonely).sum()))

@@ -169,12 +169,12 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
                  batch_size: int = 64, seed: int = 0) -> Method:
     """A trained (or random) :class:`jaxnormals.inference.Model` as a method.
 
-    Predictions come from ``jaxnormals.inference.predict_cloud``; the cloud's ground-truth
+    Predictions come from ``jaxnormals.inference.predict``; the cloud's ground-truth
     normals are passed along (when it has them and M <= ``MAX_PLANE_POINTS``) so that the
     LPFC labels and point logits come back for the plane-classification accuracy.
 
     Args:
-      model: a ``jaxnormals.inference.Model`` (``.config``, ``.variables``, ``.name``).
+      model: a ``jaxnormals.inference.Model``.
       name: display name; default ``model.name``.
       source: the checkpoint path it was loaded from (part of the resume fingerprint).
       batch_size: patches per forward pass.
@@ -186,51 +186,33 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
     from jaxnormals import inference  # deferred: importing JAX is not needed for baselines
 
     mc = model.config.model
-    name = name or str(getattr(model, "name", None) or "model")
+    name = name or str(model.name or "model")
 
     def predict(ec: EvalCloud) -> MethodOutput:
         gt = ec.cloud.normals
         if gt is not None and ec.query_indices.size > MAX_PLANE_POINTS:
             gt = None
-        pred = inference.predict_cloud(model, ec.cloud.points, ec.query_indices,
-                                       batch_size=batch_size, seed=seed, normals=gt)
-        sel = getattr(pred, "selected_scale", None)
-        return MethodOutput(normals=np.asarray(pred.normals),
-                            selected_scale=None if sel is None else np.asarray(sel),
-                            point_logits=_maybe(getattr(pred, "point_logits", None)),
-                            plane_labels=_maybe(getattr(pred, "plane_labels", None)))
-
-    @functools.cache
-    def logits_fn():
-        import jax
-
-        from jaxnormals import nets
-        from jaxnormals.inference import inference_chunk
-
-        chunk = inference_chunk(mc)
-        return jax.jit(lambda v, p: nets.apply(v, p, config=mc, chunk_size=chunk)[1][
-            "point_logits"])
+        pred = inference.predict(model, ec.cloud.points, ec.query_indices, normals=gt,
+                                 batch_size=batch_size, seed=seed, name=ec.cloud.name)
+        return MethodOutput(normals=pred.normals, selected_scale=pred.selected_scale,
+                            point_logits=pred.point_logits, plane_labels=pred.plane_labels)
 
     def plane_patches(ec: EvalCloud, centres: np.ndarray, pseed: int):
-        from jaxnormals.sampling import PatchSampler
-
-        sampler = PatchSampler.for_model(model.config, ec.cloud.points, ec.cloud.normals,
-                                         name=ec.cloud.name)
-        batch = sampler.sample(centres, np.random.default_rng(pseed))
-        logits = np.asarray(logits_fn()(model.variables, batch.patches))
+        pred = inference.predict(model, ec.cloud.points, centres, normals=ec.cloud.normals,
+                                 batch_size=batch_size, seed=pseed, keep_patches=True,
+                                 name=ec.cloud.name)
         s = 0  # the smallest radius, where the main plane matters most
-        return (batch.patches[:, s], logits[:, s] > 0, batch.plane_labels[:, s] > 0.5,
+        return (pred.patches[:, s], pred.point_logits[:, s] > 0, pred.plane_labels[:, s] > 0.5,
                 float(mc.scales[s]))
 
     fp = {"model": name, "path": "" if source is None else os.path.abspath(source),
           "variables_sha1": _digest(model.variables),
           "scales": list(mc.scales), "num_points": int(mc.num_points),
           "batch_size": int(batch_size), "seed": int(seed)}
-    has_classifier = bool(getattr(mc, "plane_classifier", True))
     return Method(name=name, predict=predict, fingerprint=fp,
                   scales=tuple(float(s) for s in mc.scales) if len(mc.scales) > 1 else None,
-                  plane_classifier=has_classifier,
-                  plane_patches=plane_patches if has_classifier else None)
+                  plane_classifier=mc.plane_classifier,
+                  plane_patches=plane_patches if mc.plane_classifier else None)
 
 
 def _digest(tree: Any) -> str:
@@ -244,7 +226,3 @@ def _digest(tree: Any) -> str:
         h.update(jax.tree_util.keystr(path).encode())
         h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
     return h.hexdigest()
-
-
-def _maybe(a) -> np.ndarray | None:
-    return None if a is None else np.asarray(a)
