@@ -17,6 +17,7 @@ import os
 import numpy as np
 from scipy.spatial import cKDTree
 
+from jaxnormals.checks import check_cloud, check_indices
 from jaxnormals.errors import InputError
 
 __all__ = ["DEFAULT_K_SWEEP", "jet_coefficient_count", "jet_normals", "pca_normals",
@@ -45,17 +46,8 @@ def jet_coefficient_count(order: int) -> int:
 def _prepare(points, query_indices, k: int, tree, source):
     """Validate inputs; return (points float64 (N,3), query indices int64 (M,), tree)."""
     where = None if source is None else os.fspath(source)
-    pts = np.asarray(points)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise InputError(f"points must have shape (N, 3), got {pts.shape}", path=where)
-    if not np.issubdtype(pts.dtype, np.number) or np.iscomplexobj(pts):
-        raise InputError(f"points must be real numbers, got dtype {pts.dtype}", path=where)
-    pts = pts.astype(np.float64, copy=False)
+    pts, _ = check_cloud(points, name=where, extent=False)
     n = pts.shape[0]
-    if not np.all(np.isfinite(pts)):
-        bad = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
-        raise InputError(f"points contain NaN or infinite coordinates (first at point {bad})",
-                         path=where)
     if isinstance(k, bool) or not isinstance(k, int | np.integer):
         raise InputError(f"k must be an integer, got {k!r}", path=where)
     if k < 3:
@@ -65,15 +57,7 @@ def _prepare(points, query_indices, k: int, tree, source):
     if query_indices is None:
         q = np.arange(n, dtype=np.int64)
     else:
-        q = np.asarray(query_indices)
-        if q.ndim != 1:
-            raise InputError(f"query_indices must be 1-D, got shape {q.shape}", path=where)
-        if q.size and not np.issubdtype(q.dtype, np.integer):
-            raise InputError(f"query_indices must be integers, got dtype {q.dtype}", path=where)
-        q = q.astype(np.int64, copy=False)
-        if q.size and (q.min() < 0 or q.max() >= n):
-            bad = int(q[(q < 0) | (q >= n)][0])
-            raise InputError(f"query index {bad} out of range for N = {n} points", path=where)
+        q = check_indices(query_indices, n, what="query_indices", name=where)
     if tree is None:
         tree = cKDTree(pts)
     elif not isinstance(tree, cKDTree) or tree.n != n or tree.m != 3:

@@ -253,14 +253,21 @@ def knn_neighbour_counts(model: ModelConfig) -> tuple[int, ...]:
                  for s in model.scales)
 
 
-def default_thetas(scales: Sequence[float]) -> tuple[float, ...]:
-    """METHOD.md's LPFC thresholds: 0.8 for scales <= 0.03 (weaker), 0.5 above."""
-    return tuple(0.8 if s <= 0.03 + 1e-9 else 0.5 for s in scales)
+def default_theta(scale: float) -> float:
+    """METHOD.md's LPFC threshold of a scale: 0.8 for scales <= 0.03 (weaker), 0.5 above.
+
+    Args:
+      scale: patch radius as a fraction of the bounding-box diagonal (1e-9 tolerance, so
+        that 0.01 + 0.02 counts as 0.03).
+    Returns:
+      theta, a threshold on the normalised normal deviation (unitless).
+    """
+    return 0.8 if scale <= 0.03 + 1e-9 else 0.5
 
 
 def thetas_of(config: Config) -> tuple[float, ...]:
     """The LPFC threshold of each scale, resolved from data.thetas or the defaults."""
-    return tuple(config.data.thetas) or default_thetas(config.model.scales)
+    return tuple(config.data.thetas) or tuple(default_theta(s) for s in config.model.scales)
 
 
 # --- dict / JSON round trip -------------------------------------------------------------
@@ -290,12 +297,14 @@ def from_dict(cls: type, data: Mapping[str, Any], *, where: str = "") -> Any:
 
 
 def save_json(config: Config, path: str | os.PathLike) -> None:
-    """Writes the resolved config as indented JSON (atomically)."""
-    tmp = f"{os.fspath(path)}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(to_dict(config), f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
+    """Writes the resolved config as indented JSON, atomically (`io.atomic_write`).
+
+    Raises:
+      InputError: the file cannot be written (named).
+    """
+    from jaxnormals.io import atomic_write  # deferred: io imports NumPy and plyfile
+
+    atomic_write(path, (json.dumps(to_dict(config), indent=2) + "\n").encode())
 
 
 def load_json(path: str | os.PathLike) -> Config:

@@ -40,6 +40,7 @@ from flax import struct
 from tqdm.auto import tqdm
 
 from jaxnormals import baselines, checkpoints, nets
+from jaxnormals.checks import check_cloud, check_indices, check_int
 from jaxnormals.config import Config, same_parameters, validate
 from jaxnormals.errors import CheckpointError, InputError
 from jaxnormals.sampling import PatchSampler, prefetch
@@ -311,12 +312,6 @@ def block_batches(sampler: PatchSampler, query: np.ndarray, *, batch_size: int, 
         yield held, patches, labels
 
 
-def _check_int(value: Any, what: str, least: int, name: Any) -> int:
-    if isinstance(value, bool) or int(value) != value or value < least:
-        raise InputError(f"{what} must be an integer >= {least}, got {value}", path=name)
-    return int(value)
-
-
 def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None = None, *,
             normals: np.ndarray | None = None, batch_size: int = DEFAULT_BATCH_SIZE,
             seed: int = 0, keep_patches: bool = False, progress: bool | tqdm = False,
@@ -351,9 +346,9 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
     Raises:
       InputError: bad points, indices or arguments; a sampler that does not fit.
     """
-    batch_size = _check_int(batch_size, "batch_size", 1, name)
-    seed = _check_int(seed, "seed", 0, name)
-    block_start = _check_int(block_start, "block_start", 0, name)
+    batch_size = check_int(batch_size, "batch_size", 1, name=name)
+    seed = check_int(seed, "seed", 0, name=name)
+    block_start = check_int(block_start, "block_start", 0, name=name)
     mc = model.config.model
     with_plane = normals is not None
     if sampler is None:
@@ -364,10 +359,8 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
         raise InputError("the sampler given does not fit this model and cloud (scales, K, "
                          "point count or normals differ)", path=name)
     n = sampler.num_cloud_points
-    query = np.arange(n) if query_indices is None else np.asarray(query_indices)
-    if query.ndim != 1 or query.size == 0:
-        raise InputError(f"query_indices must be a non-empty 1-D index array, got shape "
-                         f"{query.shape}", path=name)
+    query = np.arange(n) if query_indices is None else check_indices(
+        query_indices, n, what="query_indices", allow_empty=False, name=name)
     forward = _forward(mc, with_plane)
     variables = jax.device_put(model.variables)
     batches = block_batches(sampler, query, batch_size=batch_size, seed=seed,
@@ -398,37 +391,6 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
     return pred.replace(normals=pred.normals.astype(np.float32),
                         scale_weights=pred.scale_weights.astype(np.float32),
                         selected_scale=pred.selected_scale.astype(np.int32))
-
-
-def check_cloud_geometry(points: np.ndarray, *, name: str | os.PathLike | None = None) -> None:
-    """Raises InputError for clouds that have no normals to estimate.
-
-    Needs at least 3 points, finite coordinates, a non-zero extent, and points not all on
-    one line (fewer points than a patch's K are fine: patches resample with replacement).
-
-    Args:
-      points: (N, 3) float coordinates.
-      name: the file or cloud name, for messages.
-    """
-    pts = np.asarray(points)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise InputError(f"points must have shape (N, 3), got {pts.shape}", path=name)
-    n = pts.shape[0]
-    if n < 3:
-        raise InputError(f"a cloud needs at least 3 points to estimate normals, got {n}",
-                         path=name)
-    finite = np.isfinite(pts).all(axis=1)
-    if not finite.all():
-        raise InputError(f"NaN or infinite coordinates in {int((~finite).sum())} points "
-                         f"(first: point {int(np.argmin(finite))}, 0-based)", path=name)
-    pts = pts.astype(np.float64)
-    extent = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
-    if extent <= 0.0:
-        raise InputError("the cloud has zero extent (all points coincide)", path=name)
-    centred = (pts - pts.mean(axis=0)) / extent
-    sv = np.linalg.svd(centred.T @ centred / n, compute_uv=False)
-    if sv[1] <= 1e-12 * sv[0]:
-        raise InputError("all points lie on one line: a normal is undefined", path=name)
 
 
 def neighbourhood_summary(sampler: PatchSampler, *, probe: int = 256) -> dict[str, Any]:
@@ -504,25 +466,22 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     Returns:
       (M, 3) float32 unit normals (sign arbitrary).
     Raises:
-      InputError: bad points (see `check_cloud_geometry`), indices or arguments.
+      InputError: bad points (see `checks.check_cloud` with ``plane=True``), indices or
+        arguments.
     """
-    check_cloud_geometry(points, name=name)
-    for arg, value in (("batch_size", batch_size), ("chunk_size", chunk_size)):
-        if value is not None and (int(value) != value or value < 1):
-            raise InputError(f"{arg} must be a positive integer, got {value}", path=name)
-    if int(seed) != seed or seed < 0:
-        raise InputError(f"seed must be a non-negative integer, got {seed}", path=name)
+    check_cloud(points, name=name, plane=True)
+    check_int(batch_size, "batch_size", 1, name=name)
+    check_int(seed, "seed", 0, name=name)
     if radius is not None and not (isinstance(radius, int | float) and 0 < radius < math.inf):
         raise InputError(f"radius must be a finite number > 0, got {radius}", path=name)
     sampler = model.sampler(points, radius=radius, neighbours=neighbours, name=name)
     if summary is not None:
         summary.update(neighbourhood_summary(sampler))
     n = sampler.num_cloud_points
-    query = np.arange(n) if query_indices is None else np.asarray(query_indices)
-    if query.ndim != 1 or query.size == 0:
-        raise InputError(f"query_indices must be a non-empty 1-D index array, got shape "
-                         f"{query.shape}", path=name)
-    chunk = query.size if chunk_size is None else int(chunk_size)
+    query = np.arange(n) if query_indices is None else check_indices(
+        query_indices, n, what="query_indices", allow_empty=False, name=name)
+    chunk = query.size if chunk_size is None else check_int(chunk_size, "chunk_size", 1,
+                                                            name=name)
     chunk = max(BLOCK, math.ceil(chunk / BLOCK) * BLOCK)
     label = None if name is None else os.fspath(name)
     out = np.empty((query.size, 3), dtype=np.float32)

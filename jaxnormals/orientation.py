@@ -25,6 +25,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
+from jaxnormals.checks import check_cloud
 from jaxnormals.errors import InputError
 
 __all__ = ["orient_mst", "orient_towards"]
@@ -34,15 +35,8 @@ _WEIGHT_FLOOR = 1e-9
 
 
 def _check(points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    pts = np.asarray(points, dtype=np.float64)
-    nrm = np.asarray(normals, dtype=np.float32)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise InputError(f"points must have shape (N, 3), got {pts.shape}")
-    if nrm.shape != pts.shape:
-        raise InputError(f"normals must have the shape of points {pts.shape}, got {nrm.shape}")
-    if not (np.isfinite(pts).all() and np.isfinite(nrm).all()):
-        raise InputError("points and normals must be finite (NaN or inf found)")
-    return pts, nrm
+    """(N, 3) float64 points and (N, 3) float32 normals (required), any N, or InputError."""
+    return check_cloud(points, np.asarray(normals, dtype=np.float32), extent=False)
 
 
 def orient_towards(points: np.ndarray, normals: np.ndarray,

@@ -36,6 +36,8 @@ import numpy as np
 from flax import struct
 from scipy.spatial import cKDTree
 
+from jaxnormals.checks import check_cloud, check_indices, check_int
+from jaxnormals.config import NEIGHBOURHOODS, default_theta
 from jaxnormals.errors import InputError
 
 __all__ = [
@@ -44,15 +46,10 @@ __all__ = [
     "PatchSampler",
     "Prefetcher",
     "TrainBatches",
-    "default_theta",
     "epoch_center_indices",
     "plane_labels",
     "prefetch",
 ]
-
-
-#: The patch neighbourhood rules of :class:`PatchSampler`.
-NEIGHBOURHOODS = ("bbox", "knn")
 
 
 @struct.dataclass
@@ -78,17 +75,6 @@ class PatchBatch:
     plane_labels: np.ndarray | None = None
     center_indices: np.ndarray | None = None
     shape_ids: np.ndarray | None = None
-
-
-def default_theta(scale: float) -> float:
-    """The default LPFC threshold for a scale: 0.8 if ``scale <= 0.03``, else 0.5.
-
-    Args:
-      scale: patch radius as a fraction of the bounding-box diagonal.
-    Returns:
-      theta, a threshold on the normalised normal deviation (unitless).
-    """
-    return 0.8 if scale <= 0.03 else 0.5
 
 
 def plane_labels(center_normals: np.ndarray, point_normals: np.ndarray,
@@ -123,36 +109,6 @@ def plane_labels(center_normals: np.ndarray, point_normals: np.ndarray,
     bound = lo + th * (hi - lo + np.float32(0.01))
     bound2 = np.where(bound >= 0, bound * bound, np.float32(-1))
     return (dev2 <= bound2).astype(np.float32)
-
-
-def _check_cloud(points: Any, normals: Any, name: str | None) -> tuple[np.ndarray,
-                                                                         np.ndarray | None]:
-    """Validates a cloud; returns points (N,3) float64 and normals (N,3) float32|None."""
-    pts = np.asarray(points)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise InputError(f"points must have shape (N, 3), got {pts.shape}", path=name)
-    if pts.shape[0] == 0:
-        raise InputError("the point cloud is empty (0 points)", path=name)
-    if not np.issubdtype(pts.dtype, np.number):
-        raise InputError(f"points must be numeric, got dtype {pts.dtype}", path=name)
-    pts = pts.astype(np.float64)
-    bad = ~np.isfinite(pts).all(axis=1)
-    if bad.any():
-        raise InputError(f"{int(bad.sum())} points have NaN/inf coordinates "
-                         f"(first: point {int(np.argmax(bad))})", path=name)
-    nrm = None
-    if normals is not None:
-        nrm = np.asarray(normals)
-        if nrm.ndim != 2 or nrm.shape[1] != 3:
-            raise InputError(f"normals must have shape (N, 3), got {nrm.shape}", path=name)
-        if nrm.shape[0] != pts.shape[0]:
-            raise InputError(f"{nrm.shape[0]} normals for {pts.shape[0]} points", path=name)
-        nrm = nrm.astype(np.float32)
-        bad = ~np.isfinite(nrm).all(axis=1)
-        if bad.any():
-            raise InputError(f"{int(bad.sum())} normals have NaN/inf components "
-                             f"(first: normal {int(np.argmax(bad))})", path=name)
-    return pts, nrm
 
 
 # Cells per patch radius of the rejection-sampling grids (cell edge h = r / 3).
@@ -323,7 +279,7 @@ class PatchSampler:
       normals: (N, 3) float ground-truth normals (unoriented), or None.
       scales: S radii as fractions of the bounding-box diagonal, each > 0.
       num_points: K, points per patch.
-      thetas: S LPFC thresholds, or None for ``default_theta(scale)`` per scale.
+      thetas: S LPFC thresholds, or None for ``config.default_theta(scale)`` per scale.
       workers: threads for the cKDTree queries (-1: all cores). Default 1: one batch's
         query is too short for threads to pay off (measured on 2 cores:
         ``bench/sampler.py``); run the sampler in :func:`prefetch` to overlap it.
@@ -343,16 +299,14 @@ class PatchSampler:
                  radii: Sequence[float] | None = None,
                  name: str | os.PathLike | None = None):
         self.name = None if name is None else os.fspath(name)
-        self._points, self._normals = _check_cloud(points, normals, self.name)
+        self._points, self._normals = check_cloud(points, normals, name=self.name)
         scales_arr = np.asarray(scales, dtype=np.float64).reshape(-1)
         if scales_arr.size == 0:
             raise InputError("scales must hold at least one scale", path=self.name)
         if not (np.isfinite(scales_arr).all() and (scales_arr > 0).all()):
             raise InputError(f"scales must be finite and > 0, got {list(scales_arr)}",
                              path=self.name)
-        if int(num_points) != num_points or num_points < 1:
-            raise InputError(f"num_points must be a positive integer, got {num_points}",
-                             path=self.name)
+        num_points = check_int(num_points, "num_points", 1, name=self.name)
         if thetas is None:
             thetas_arr = np.array([default_theta(float(s)) for s in scales_arr])
         else:
@@ -364,9 +318,6 @@ class PatchSampler:
             raise InputError(f"neighbourhood must be one of {NEIGHBOURHOODS}, got "
                              f"{neighbourhood!r}", path=self.name)
         diag = float(np.linalg.norm(self._points.max(axis=0) - self._points.min(axis=0)))
-        if diag <= 0.0:
-            raise InputError("the point cloud has zero extent (all points coincide)",
-                             path=self.name)
         self.scales = tuple(float(s) for s in scales_arr)
         self.thetas = tuple(float(t) for t in thetas_arr)
         self.num_points = int(num_points)
@@ -434,9 +385,7 @@ class PatchSampler:
         if neighbours is not None or mc.neighbourhood == "knn":
             counts = np.asarray(knn_neighbour_counts(mc), dtype=np.float64)
             if neighbours is not None:
-                if isinstance(neighbours, bool) or int(neighbours) != neighbours or neighbours < 3:
-                    raise InputError(f"neighbours must be an integer >= 3, got {neighbours}",
-                                     path=kwargs.get("name"))
+                neighbours = check_int(neighbours, "neighbours", 3, name=kwargs.get("name"))
                 counts = neighbours * counts / counts[0]
             return cls(points, normals, neighbourhood="knn",
                        neighbours=tuple(max(1, round(c)) for c in counts), **kwargs)
@@ -478,20 +427,8 @@ class PatchSampler:
         return self._normals is not None
 
     def _check_indices(self, center_indices: Any) -> np.ndarray:
-        idx = np.asarray(center_indices)
-        if idx.ndim != 1:
-            raise InputError(f"center_indices must have shape (B,), got {idx.shape}",
-                             path=self.name)
-        if idx.size and not np.issubdtype(idx.dtype, np.integer):
-            raise InputError(f"center_indices must be integers, got dtype {idx.dtype}",
-                             path=self.name)
-        idx = idx.astype(np.int64)
-        n = self.num_cloud_points
-        bad = (idx < 0) | (idx >= n)
-        if bad.any():
-            raise InputError(f"center index {int(idx[np.argmax(bad)])} out of range "
-                             f"[0, {n})", path=self.name)
-        return idx
+        return check_indices(center_indices, self.num_cloud_points, what="center_indices",
+                             name=self.name)
 
     def point_indices(self, center_indices: np.ndarray,
                       rng: np.random.Generator) -> np.ndarray:

@@ -13,12 +13,12 @@ import pytest
 from scipy import stats
 from scipy.spatial import cKDTree
 
+from jaxnormals.config import default_theta
 from jaxnormals.errors import InputError
 from jaxnormals.sampling import (
     PatchBatch,
     PatchSampler,
     TrainBatches,
-    default_theta,
     epoch_center_indices,
     plane_labels,
     prefetch,

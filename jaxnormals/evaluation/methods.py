@@ -92,10 +92,10 @@ class EvalCloud:
         return self.__dict__["_knn"]
 
 
-#: plane_patches(cloud, center_indices (P,), seed) -> (patches (P, K, 3), predicted (P, K),
-#: labels (P, K), radius): a few patches for the plane-classification picture.
-PlanePatches = Callable[[EvalCloud, np.ndarray, int], tuple[np.ndarray, np.ndarray,
-                                                             np.ndarray, float]]
+#: plane_patches(cloud, count P, seed) -> (patches (P, K, 3), predicted (P, K) bool,
+#: labels (P, K) bool, radius): a few patches for the plane-classification picture.
+PlanePatches = Callable[[EvalCloud, int, int], tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                     float]]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,6 +184,7 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
       Method with the model's scales (multi-scale) and plane classifier flag.
     """
     from jaxnormals import inference  # deferred: importing JAX is not needed for baselines
+    from jaxnormals.config import thetas_of
 
     mc = model.config.model
     name = name or str(model.name or "model")
@@ -197,11 +198,13 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         return MethodOutput(normals=pred.normals, selected_scale=pred.selected_scale,
                             point_logits=pred.point_logits, plane_labels=pred.plane_labels)
 
-    def plane_patches(ec: EvalCloud, centres: np.ndarray, pseed: int):
+    def plane_patches(ec: EvalCloud, count: int, pseed: int):
+        s = 0  # the smallest radius, where the main plane matters most
+        centres = plane_centres(ec, radius=mc.scales[s], theta=thetas_of(model.config)[s],
+                                count=count, seed=pseed)
         pred = inference.predict(model, ec.cloud.points, centres, normals=ec.cloud.normals,
                                  batch_size=batch_size, seed=pseed, keep_patches=True,
                                  name=ec.cloud.name)
-        s = 0  # the smallest radius, where the main plane matters most
         return (pred.patches[:, s], pred.point_logits[:, s] > 0, pred.plane_labels[:, s] > 0.5,
                 float(mc.scales[s]))
 
@@ -213,6 +216,35 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
                   scales=tuple(float(s) for s in mc.scales) if len(mc.scales) > 1 else None,
                   plane_classifier=mc.plane_classifier,
                   plane_patches=plane_patches if mc.plane_classifier else None)
+
+
+def plane_centres(ec: EvalCloud, *, radius: float, theta: float, count: int,
+                  seed: int) -> np.ndarray:
+    """`count` evaluated points whose patches mix on- and off-plane points the most.
+
+    Scores 64 random evaluated points by how far the on-plane share of their LPFC labels
+    (all the points of the ball of `radius`, threshold `theta`) is from one half.
+
+    Args:
+      ec: a cloud with ground-truth normals.
+      radius: patch radius, a fraction of the bounding-box diagonal.
+      theta: the LPFC threshold at that radius.
+      count: how many centres.
+      seed: seed of the 64 candidates.
+    Returns:
+      (count,) int64 sorted point indices.
+    """
+    from jaxnormals.sampling import plane_labels
+
+    rng = np.random.default_rng(seed)
+    q = ec.query_indices
+    cand = q[rng.choice(q.size, size=min(q.size, 64), replace=False)]
+    pts, nrm = ec.cloud.points, ec.cloud.normals
+    diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    balls = ec.tree.query_ball_point(pts[cand], radius * diag)
+    mix = np.array([abs(float(plane_labels(nrm[c], nrm[b], theta).mean()) - 0.5)
+                    if len(b) > 2 else 1.0 for c, b in zip(cand, balls, strict=True)])
+    return np.sort(cand[np.argsort(mix, kind="stable")[:count]])
 
 
 def _digest(tree: Any) -> str:

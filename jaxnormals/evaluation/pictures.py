@@ -45,27 +45,6 @@ def _plot_clouds(categories: Mapping[str, Sequence[str]], done: Mapping[str, Any
     return pairs
 
 
-def _plane_centres(ec: EvalCloud, m: Method, count: int, seed: int) -> np.ndarray:
-    """`count` evaluated points whose patches mix on- and off-plane points the most.
-
-    Scores 64 random evaluated points by how far the on-plane share of their LPFC labels
-    (at the method's first radius, all ball points) is from one half; returns (count,) int64.
-    """
-    from jaxnormals.sampling import default_theta, plane_labels
-
-    rng = np.random.default_rng(seed)
-    q = ec.query_indices
-    cand = q[rng.choice(q.size, size=min(q.size, 64), replace=False)]
-    radius = float((m.fingerprint.get("scales") or [0.05])[0])
-    pts, nrm = ec.cloud.points, ec.cloud.normals
-    diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
-    balls = ec.tree.query_ball_point(pts[cand], radius * diag)
-    theta = default_theta(radius)
-    mix = np.array([abs(float(plane_labels(nrm[c], nrm[b], theta).mean()) - 0.5)
-                    if len(b) > 2 else 1.0 for c, b in zip(cand, balls, strict=True)])
-    return np.sort(cand[np.argsort(mix, kind="stable")[:count]])
-
-
 def make_plots(out: Path, data_dir: Path, methods: Sequence[Method],
                per_cloud: Mapping[str, Mapping[str, Any]],
                categories: Mapping[str, Sequence[str]], *, all_clouds: bool,
@@ -102,9 +81,8 @@ def make_plots(out: Path, data_dir: Path, methods: Sequence[Method],
             cat == next(iter(categories), None)
             and not any(c in categories for c in PLANE_PLOT_CATEGORIES))
         if m.plane_patches is not None and cloud.normals is not None and planes:
-            ec = EvalCloud(cloud, q)
-            centres = _plane_centres(ec, m, PLANE_PLOT_PATCHES, seed=0)
-            patches, pred, lab, radius = m.plane_patches(ec, centres, 0)
+            patches, pred, lab, radius = m.plane_patches(EvalCloud(cloud, q),
+                                                         PLANE_PLOT_PATCHES, 0)
             p = plots.plot_plane_patches(patches, pred, lab, folder / f"{c}_planes.png",
                                          title=f"{m.name} - {c}", radius=radius)
             pictures[m.name].append((f"{label} - main-plane classification",

@@ -1,0 +1,65 @@
+"""The shared input checks: one rule, one message, whichever entry point gets the input."""
+
+import numpy as np
+import pytest
+
+from jaxnormals import baselines, orientation
+from jaxnormals.checks import check_cloud, check_indices, check_int
+from jaxnormals.errors import InputError
+from jaxnormals.sampling import PatchSampler
+
+
+def _message(fn) -> str:
+    with pytest.raises(InputError) as info:
+        fn()
+    return str(info.value)
+
+
+def test_a_bad_cloud_gets_the_same_message_everywhere():
+    pts = np.random.default_rng(0).normal(size=(20, 3))
+    pts[7, 2] = np.inf
+    good = np.ones((20, 3))
+    messages = {
+        "check": _message(lambda: check_cloud(pts, name="c.xyz")),
+        "sampler": _message(lambda: PatchSampler(pts, scales=[0.1], name="c.xyz")),
+        "pca": _message(lambda: baselines.pca_normals(pts, None, k=5, source="c.xyz")),
+        "orient": _message(lambda: orientation.orient_mst(pts, good)),
+    }
+    assert messages["check"] == "c.xyz: 1 points have NaN or infinite coordinates (first: " \
+                                "point 7, 0-based); they must be finite"
+    assert messages["sampler"] == messages["pca"] == messages["check"]
+    assert messages["orient"] == messages["check"].removeprefix("c.xyz: ")
+
+
+def test_levels_of_the_cloud_check():
+    line = np.outer(np.linspace(0, 1, 10), [1.0, 2, 3])
+    pts, nrm = check_cloud(line.astype(np.float32), np.ones((10, 3)))  # a line has patches
+    assert pts.dtype == np.float64 and nrm.dtype == np.float32
+    with pytest.raises(InputError, match="one line"):
+        check_cloud(line, plane=True)
+    with pytest.raises(InputError, match="at least 3 points to estimate normals, got 2"):
+        check_cloud(line[:2], plane=True)
+    with pytest.raises(InputError, match="at least 1 point to cut patches, got 0.*empty"):
+        check_cloud(np.zeros((0, 3)))
+    assert check_cloud(np.zeros((0, 3)), extent=False)[0].shape == (0, 3)
+    with pytest.raises(InputError, match="zero extent"):
+        check_cloud(np.ones((4, 3)))
+    with pytest.raises(InputError, match="real numbers"):
+        check_cloud(np.ones((4, 3), dtype=complex))
+    with pytest.raises(InputError, match="2 normals for 3 points"):
+        check_cloud(np.eye(3), np.eye(3)[:2])
+
+
+def test_indices_and_integers():
+    np.testing.assert_array_equal(check_indices([2, 0], 3), [2, 0])
+    assert check_indices(np.zeros(0, np.int32), 3).dtype == np.int64
+    for bad, match in [([3], "out of range"), ([-1], "out of range"), ([0.5], "integers"),
+                       (np.zeros((2, 2), np.int64), "1-D")]:
+        with pytest.raises(InputError, match=match):
+            check_indices(bad, 3, what="center_indices")
+    with pytest.raises(InputError, match="query_indices must be a non-empty 1-D"):
+        check_indices([], 3, what="query_indices", allow_empty=False)
+    assert check_int(4.0, "k", 1) == 4
+    for bad in (0, 1.5, True):
+        with pytest.raises(InputError, match="k must be an integer >= 1"):
+            check_int(bad, "k", 1)
