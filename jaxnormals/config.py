@@ -1,6 +1,7 @@
 """Configuration as data: frozen dataclasses, JSON round trip, and `a.b=value` overrides.
 
-Presets live in the top-level ``configs/`` folder, one ``get_config()`` per file. The
+Presets live in the top-level ``configs/`` package, one ``get_config()`` per module
+(``from configs import cpu`` from the repository root; `load_preset` takes a file path). The
 resolved config is saved beside every checkpoint as ``config.json`` so that a run folder
 rebuilds its model without anything else.
 """
@@ -12,6 +13,7 @@ import importlib.util
 import inspect
 import json
 import os
+import sys
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -325,14 +327,37 @@ def load_preset(path: str | os.PathLike, *, scales: Sequence[float] | None = Non
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise ConfigError(f"config file {path} does not exist")
-    spec = importlib.util.spec_from_file_location(f"jaxnormals_preset_{abs(hash(path))}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _preset_module(path)
     if not hasattr(module, "get_config"):
         raise ConfigError(f"config file {path} has no get_config()")
     if scales is not None and "scales" in inspect.signature(module.get_config).parameters:
         return module.get_config(scales=tuple(scales))
     return module.get_config()
+
+
+def _preset_module(path: str) -> types.ModuleType:
+    """The module of a preset file: ``configs/quick.py`` is imported as ``configs.quick``
+    when its folder is a package (so that presets import one another), with the folder's
+    parent on sys.path meanwhile; any other file is run on its own."""
+    folder = os.path.dirname(os.path.abspath(path))
+    package, stem = os.path.basename(folder), os.path.splitext(os.path.basename(path))[0]
+    if (os.path.isfile(os.path.join(folder, "__init__.py")) and package.isidentifier()
+            and stem.isidentifier()):
+        root = os.path.dirname(folder)
+        sys.path.insert(0, root)
+        try:
+            module = importlib.import_module(f"{package}.{stem}")
+        finally:
+            sys.path.remove(root)
+        if not os.path.samefile(module.__file__, path):
+            raise ConfigError(f"config file {path}: importing {package}.{stem} found "
+                              f"{module.__file__} instead (another {package!r} package was "
+                              f"imported first)")
+        return module
+    spec = importlib.util.spec_from_file_location(f"jaxnormals_preset_{abs(hash(path))}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def override(config: Config, assignments: Sequence[str]) -> Config:
