@@ -225,7 +225,7 @@ def jet_normals(points, query_indices=None, *, k: int, order: int = 2,
         scale = np.where(radius > 0, radius, 1.0)
         local = np.matmul(rel, frames) / scale[:, None, None]
         x, y, z = local[..., 2], local[..., 1], local[..., 0]   # largest, middle, normal axis
-        # Powers by repeated products (float ** int-array is ~40x slower than this).
+        # Powers by repeated products: float ** int-array is much slower (bench/README.md).
         xp, yp = [np.ones_like(x)], [np.ones_like(y)]
         for _ in range(order):
             xp.append(xp[-1] * x)

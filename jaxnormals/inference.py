@@ -50,11 +50,9 @@ from jaxnormals.sampling import PatchSampler, prefetch
 BLOCK = 128
 # Patches per network call (sampled together by the background thread) ...
 DEFAULT_BATCH_SIZE = 64
-# ... and per chunk inside the call (nets.apply's chunk_size) for wide networks, whose
-# (batch, K, width) activations overflow the cache: on the 2-core CPU the paper's widths (1024)
-# ran 2.1-2.2x faster in chunks of 8 (`bench/throughput.py`, layout 64/8 vs 64/64); the CPU
-# preset's (256) ran 5-19% slower, and predicting a 100k-point cloud 20% slower, so it is
-# not chunked.
+# ... and per chunk inside the call (nets.apply's chunk_size) for wide networks only: their
+# (batch, K, width) activations overflow the cache, narrow ones fit it and run slower in
+# chunks (the figures: bench/README.md, "Figures behind constants").
 INFERENCE_CHUNK = 8
 CHUNK_FROM_WIDTH = 512
 # Neighbours of the PCA normal used at isolated points (see `predict`).

@@ -372,8 +372,8 @@ def apply(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
     updated running statistics are returned as ``extras["batch_stats"]``.
 
     `chunk_size` (inference only): run the batch `chunk_size` patches at a time inside one
-    `lax.map`, the same function with cache-sized activations: on a 2-core CPU, chunks of 8
-    run the paper's network ~2x faster than one (64, 500, 1024) activation per layer.
+    `lax.map`, the same function with cache-sized activations (faster for wide networks on
+    a CPU: `inference.INFERENCE_CHUNK`).
     """
     check_patches(patches, config)
     model = build(config)

@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# Patches per step of the fused pooled layer's loop: on the 2-core CPU, 4 ran the forward of
-# the paper's 128 -> 1024 layer 1.2x faster than 8 (its (4, 500, 1024) block is 8 MB).
+# Patches per step of the fused pooled layer's loop: a (4, 500, 1024) float32 block is 8 MB,
+# which stays in cache where 8 patches do not (the figure: bench/README.md).
 POOL_CHUNK = 4
 
 
