@@ -126,7 +126,7 @@ def test_errors_are_clean_and_write_nothing(tmp_path, model_dir, cloud, capsys, 
 
 
 def test_no_shipped_weights_and_no_ckpt(tmp_path, cloud, capsys, monkeypatch):
-    monkeypatch.setattr(inference, "default_model_path", lambda: tmp_path / "absent")
+    monkeypatch.setattr(inference.models, "default_model_path", lambda: tmp_path / "absent")
     np.savetxt(tmp_path / "c.xyz", cloud)
     assert _run(tmp_path / "c.xyz", "-o", tmp_path / "o.xyz") == 2
     assert "no shipped weights in this install" in capsys.readouterr().err

@@ -32,7 +32,7 @@ def test_resolve_model_accepts_a_model_or_a_path(tiny, exported):
 
 
 def test_missing_shipped_weights_is_a_clear_error(monkeypatch, tmp_path):
-    monkeypatch.setattr(inference, "default_model_path", lambda: tmp_path / "absent")
+    monkeypatch.setattr(inference.models, "default_model_path", lambda: tmp_path / "absent")
     with pytest.raises(CheckpointError, match="no shipped weights.*--ckpt RUN"):
         inference.load_default_model()
     with pytest.raises(CheckpointError, match="no shipped weights"):

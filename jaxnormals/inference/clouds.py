@@ -1,0 +1,142 @@
+"""Normals of whole clouds: the checked, chunked form of `predict`, with the neighbourhood
+overrides (an absolute radius or a neighbour count), the fast path, and a summary of the
+patches used for the user.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from jaxnormals import baselines
+from jaxnormals.checks import check_cloud, check_indices, check_int
+from jaxnormals.errors import InputError
+from jaxnormals.inference.models import Model
+from jaxnormals.inference.prediction import BLOCK, DEFAULT_BATCH_SIZE, predict
+from jaxnormals.sampling import PatchSampler
+
+# A patch should hold at least this many distinct points: fewer and the network sees
+# a handful of resampled points (`neighbourhood_summary` warns).
+MIN_PATCH_POINTS = 32
+
+
+def neighbourhood_summary(sampler: PatchSampler, *, probe: int = 256) -> dict[str, Any]:
+    """What the sampler's neighbourhood rule gives on its cloud, for the user: the rule, the
+    median patch radius of each scale in the cloud's units and the median number of cloud
+    points a patch is cut from (measured at `probe` fixed random centres), and warnings
+    when the cloud is too small or too sparse for sensible patches.
+
+    Returns:
+      {"rule": str, "radii": [S floats], "points": [S ints], "warnings": [str, ...]}.
+    """
+    n = sampler.num_cloud_points
+    centres = np.random.default_rng(0).choice(n, size=min(n, probe), replace=False)
+    radii = sampler.patch_radii(centres, np.random.default_rng(0))
+    radii = np.median(radii, axis=0)
+    if sampler.neighbours is not None:
+        rule = "knn " + ",".join(map(str, sampler.neighbours))
+        counts = np.asarray(sampler.neighbours)
+    else:
+        rule = ("radius " if sampler.neighbourhood == "bbox" and not np.allclose(
+            sampler.radii, np.asarray(sampler.scales) * sampler.diagonal) else "bbox ")
+        rule += ",".join(f"{r:.4g}" for r in sampler.radii)
+        counts = np.array([np.median(sampler.tree.query_ball_point(
+            sampler.points[centres], r, return_length=True)) for r in sampler.radii])
+    warnings = []
+    if n < 10 * MIN_PATCH_POINTS:
+        warnings.append(f"the cloud has only {n} points: patches span much of it, so "
+                        f"normals are smoothed (a classical estimator may do as well)")
+    if counts.min() < MIN_PATCH_POINTS:
+        warnings.append(f"the smallest patch holds a median {int(counts.min())} points "
+                        f"(fewer than {MIN_PATCH_POINTS}): the cloud is too sparse for this "
+                        f"neighbourhood; pass a larger --radius or --neighbours")
+    return {"rule": rule, "radii": [float(r) for r in radii],
+            "points": [int(c) for c in counts], "warnings": warnings}
+
+
+def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray | None = None,
+                    *, batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
+                    chunk_size: int | None = 100_000, radius: float | None = None,
+                    neighbours: int | None = None, progress: bool = False,
+                    name: str | os.PathLike | None = None,
+                    summary: dict[str, Any] | None = None,
+                    fast_variation: float | None = None) -> np.ndarray:
+    """Unoriented normals at `query_indices` of a cloud, in bounded memory.
+
+    The query is processed `chunk_size` positions at a time (rounded up to a multiple of
+    BLOCK), each chunk by `predict` with its first block number and one
+    shared `PatchSampler`; the network compiles once (the last batch is padded). The output
+    depends only on (`seed`, point order), not on `batch_size` or `chunk_size`.
+    At an isolated point (its smallest patch ball holds no other point, e.g. in a cloud
+    of a few far-apart points) the network has no input; the PCA normal of its
+    FALLBACK_NEIGHBOURS nearest points is returned there instead.
+
+    Args:
+      model: the model.
+      points: (N, 3) float coordinates (any units: patch radii are fractions of the
+        bounding-box diagonal, as in training).
+      query_indices: (M,) int indices of the points to estimate; None for all N.
+      batch_size: patches per network call (>= 1).
+      seed: seed of the random patch subsets (>= 0).
+      chunk_size: query positions per chunk (>= 1), or None for one chunk.
+      radius: an absolute patch radius for the first scale (the cloud's units) instead of
+        the model's neighbourhood rule; the other scales keep their ratio to it.
+      neighbours: the first scale's neighbour count instead of the model's rule (knn
+        patches); the other scales keep their ratio to it.
+      progress: show a tqdm bar with points/s.
+      name: the cloud's file or name, for messages and the bar.
+      summary: a dict that receives `neighbourhood_summary` of the patches used, and
+        ``fast_share``, the fraction of the query given the fast path's normal.
+      fast_variation: the fast path's threshold (see config.InferenceConfig; 0 = the
+        network everywhere), or None for the model's ``config.inference.fast_variation``.
+        Where the network runs, knn models give exactly the normals of the full network.
+    Returns:
+      (M, 3) float32 unit normals (sign arbitrary).
+    Raises:
+      InputError: bad points (see `checks.check_cloud` with ``plane=True``), indices or
+        arguments.
+    """
+    check_cloud(points, name=name, plane=True)
+    check_int(batch_size, "batch_size", 1, name=name)
+    check_int(seed, "seed", 0, name=name)
+    if radius is not None and not (isinstance(radius, int | float) and 0 < radius < math.inf):
+        raise InputError(f"radius must be a finite number > 0, got {radius}", path=name)
+    sampler = model.sampler(points, radius=radius, neighbours=neighbours, name=name)
+    if summary is not None:
+        summary.update(neighbourhood_summary(sampler))
+    n = sampler.num_cloud_points
+    query = np.arange(n) if query_indices is None else check_indices(
+        query_indices, n, what="query_indices", allow_empty=False, name=name)
+    chunk = query.size if chunk_size is None else check_int(chunk_size, "chunk_size", 1,
+                                                            name=name)
+    chunk = max(BLOCK, math.ceil(chunk / BLOCK) * BLOCK)
+    label = None if name is None else os.fspath(name)
+    out = np.empty((query.size, 3), dtype=np.float32)
+    inference = model.config.inference
+    threshold = inference.fast_variation if fast_variation is None else float(fast_variation)
+    if not 0 <= threshold <= 1 / 3:
+        raise InputError(f"fast_variation must be in [0, 1/3], got {threshold}", path=name)
+    bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=label or "predict",
+               smoothing=0.05)
+    positions = np.arange(query.size)
+    if threshold > 0 and n >= inference.fast_neighbours:
+        fast_normals, variation = baselines.pca_with_variation(
+            sampler.points, query, k=inference.fast_neighbours, tree=sampler.tree, workers=-1,
+            source=name)
+        flat = variation < threshold
+        out[flat] = fast_normals[flat]
+        positions = np.flatnonzero(~flat)
+        bar.update(int(flat.sum()))
+    if summary is not None:
+        summary["fast_share"] = 1.0 - positions.size / query.size
+    for start in range(0, positions.size, chunk):
+        part = positions[start:start + chunk]
+        out[part] = predict(
+            model, points, query[part], batch_size=batch_size, seed=seed,
+            progress=bar, name=label, block_start=start // BLOCK, sampler=sampler).normals
+    bar.close()
+    return out
