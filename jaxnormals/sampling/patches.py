@@ -1,35 +1,10 @@
-"""Patch sampling: cKDTree balls, PCPNet's patch rules, LPFC labels, the training order.
-
-The host side of the input pipeline (NumPy/SciPy only, no JAX):
-
-- :class:`PatchSampler` builds one :class:`scipy.spatial.cKDTree` per cloud and cuts
-  multi-scale patches around given centre points: all points within r of the centre
-  (the centre included), K of them drawn uniformly without replacement when the ball
-  holds at least K, resampled uniformly with replacement when it holds fewer (never
-  zero padding), translated to the centre and divided by r so they lie in the unit
-  ball. Radii are fractions of the cloud's bounding-box diagonal (the paper's rule,
-  ``neighbourhood="bbox"``), or absolute (``radii=``); with ``neighbourhood="knn"`` a
-  patch is the K_s nearest neighbours of its centre, divided by the distance to the
-  K_s-th, so it follows the local density and no global quantity enters
-  (docs/NEIGHBOURHOODS.md).
-- :func:`plane_labels` computes the Local Plane Features Constraint (LPFC) labels.
-- :class:`TrainBatches` yields the batches of one training epoch, reproducible from
-  ``(seed, epoch)`` alone, with cheap resumption through ``start_batch``.
-- :func:`prefetch` runs any batch iterator in a background thread.
-
-Everything is vectorised over the balls of a batch: one ``query_ball_point`` call
-for all centres and all scales, the returned lists flattened once, and the random
-selection done with segmented NumPy operations.
-"""
+"""The patch sampler of one cloud: PCPNet's ball rule, absolute radii, or knn patches."""
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import os
-import queue
-import threading
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -39,17 +14,11 @@ from scipy.spatial import cKDTree
 from jaxnormals.checks import check_cloud, check_indices, check_int
 from jaxnormals.config import NEIGHBOURHOODS, default_theta
 from jaxnormals.errors import InputError
+from jaxnormals.sampling.grid import CellGrid
+from jaxnormals.sampling.labels import plane_labels
 
-__all__ = [
-    "NEIGHBOURHOODS",
-    "PatchBatch",
-    "PatchSampler",
-    "Prefetcher",
-    "TrainBatches",
-    "epoch_center_indices",
-    "plane_labels",
-    "prefetch",
-]
+# A scale gets a cell grid when its probed median ball holds >= this many times K points.
+_GRID_MIN_RATIO = 4.0
 
 
 @struct.dataclass
@@ -77,50 +46,6 @@ class PatchBatch:
     shape_ids: np.ndarray | None = None
 
 
-def plane_labels(center_normals: np.ndarray, point_normals: np.ndarray,
-                 theta: float | np.ndarray) -> np.ndarray:
-    """LPFC main-plane labels of patch points (pure NumPy).
-
-    ``P_j = min(||n_j - n_t||, ||n_j + n_t||)``, rescaled over the patch's K points as
-    ``(P - min P) / (max P - min P + 0.01)``; ``Y_j = 1`` if ``P_j <= theta`` else 0.
-    Invariant to the sign of every normal.
-
-    Args:
-      center_normals: (..., 3) float, the centre normal n_t of each patch.
-      point_normals: (..., K, 3) float, the normals n_j of the patch points.
-      theta: threshold, a float or an array broadcastable to the leading shape ``...``
-        (e.g. shape (S,) for point normals of shape (B, S, K, 3)).
-    Returns:
-      (..., K) float32 labels in {0, 1}.
-    """
-    nt = np.asarray(center_normals, dtype=np.float32)
-    nj = np.asarray(point_normals, dtype=np.float32)
-    # min(|n_j - n_t|^2, |n_j + n_t|^2) = |n_j|^2 + |n_t|^2 - 2 |n_j . n_t|.
-    dot = np.einsum("...kc,...c->...k", nj, nt)
-    dev2 = np.einsum("...kc,...kc->...k", nj, nj)
-    dev2 += np.einsum("...c,...c->...", nt, nt)[..., None]
-    dev2 -= 2 * np.abs(dot)
-    np.maximum(dev2, 0, out=dev2)
-    # (P_j - lo) / (hi - lo + 0.01) <= theta  <=>  P_j <= lo + theta (hi - lo + 0.01),
-    # compared on squares so that only the per-patch lo and hi need a square root.
-    lo = np.sqrt(dev2.min(axis=-1, keepdims=True))
-    hi = np.sqrt(dev2.max(axis=-1, keepdims=True))
-    th = np.asarray(theta, dtype=np.float32)[..., None]
-    bound = lo + th * (hi - lo + np.float32(0.01))
-    bound2 = np.where(bound >= 0, bound * bound, np.float32(-1))
-    return (dev2 <= bound2).astype(np.float32)
-
-
-# Cells per patch radius of the rejection-sampling grids (cell edge h = r / 3).
-_CELLS_PER_RADIUS = 3
-# A ball goes to the rejection sampler when it provably holds >= this many times K points.
-_REJECTION_MIN_RATIO = 2.0
-# A scale gets a grid when its probed median ball holds >= this many times K points.
-_GRID_MIN_RATIO = 4.0
-# ... and when its candidate budget is at most this many times K.
-_REJECTION_MAX_BUDGET = 16
-
-
 def point_keys(salt: int, centres: np.ndarray, scale: int, count: int) -> np.ndarray:
     """Uniform [0, 1) numbers, a pure function of (salt, centre index, scale, rank).
 
@@ -143,122 +68,6 @@ def point_keys(salt: int, centres: np.ndarray, scale: int, count: int) -> np.nda
         z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
         z ^= z >> np.uint64(31)
     return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 2**53)
-
-
-class _CellGrid:
-    """The cloud's points bucketed in cubic cells of edge ``h = r / 3`` (one patch scale).
-
-    Draws uniform random ball points by rejection: uniform over the points of the cells
-    that meet the ball, kept when within r. Used for balls that provably hold many more
-    points than K, where enumerating the whole ball (``query_ball_point``) dominates.
-    """
-
-    def __init__(self, points: np.ndarray, radius: float):
-        self.radius = float(radius)
-        self.h = self.radius / _CELLS_PER_RADIUS
-        pad = _CELLS_PER_RADIUS + 1  # neighbour cells of any point stay inside the grid
-        self.origin = points.min(axis=0) - pad * self.h
-        cells = np.floor((points - self.origin) / self.h).astype(np.int64)
-        self.dims = cells.max(axis=0) + pad + 1
-        keys = self._keys(cells)
-        self.order = np.argsort(keys, kind="stable")
-        self.keys, self.starts, self.counts = np.unique(keys[self.order], return_index=True,
-                                                        return_counts=True)
-        span = np.arange(-_CELLS_PER_RADIUS, _CELLS_PER_RADIUS + 1)
-        self.offsets = np.stack(np.meshgrid(span, span, span, indexing="ij"), -1).reshape(-1, 3)
-
-    def _keys(self, cells: np.ndarray) -> np.ndarray:
-        return (cells[..., 0] * self.dims[1] + cells[..., 1]) * self.dims[2] + cells[..., 2]
-
-    def draw_distinct(self, points: np.ndarray, centres: np.ndarray, k: int,
-                      rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """K distinct uniform ball points, for the balls that surely hold >= 2K points.
-
-        The accepted candidates of a row are i.i.d. uniform over its ball; the first K
-        distinct of them (in draw order) are a uniform random K-subset in random order.
-        A row whose budget of candidates yields fewer than K distinct points is left to
-        the caller (its exact sampler), which keeps every row's law exact.
-
-        Args:
-          points: (N, 3) float64 cloud (the one the grid was built from).
-          centres: (R, 3) float64 ball centres.
-          k: K.
-          rng: the generator.
-        Returns:
-          rows (R',) int64 indices of the rows served and (R', K) int64 point indices.
-        """
-        r2 = self.radius * self.radius
-        cells = np.floor((centres - self.origin) / self.h).astype(np.int64)
-        cells = cells[:, None, :] + self.offsets  # (R, C, 3)
-        lo = self.origin + cells * self.h
-        rel_lo, rel_hi = lo - centres[:, None, :], lo + self.h - centres[:, None, :]
-        near2 = np.square(np.maximum(np.maximum(rel_lo, -rel_hi), 0.0)).sum(-1)
-        far2 = np.square(np.maximum(-rel_lo, rel_hi)).sum(-1)
-        keys = self._keys(cells)
-        pos = np.minimum(np.searchsorted(self.keys, keys), self.keys.size - 1)
-        meets = (self.keys[pos] == keys) & (near2 <= r2 * (1 + 1e-9) + 1e-9 * self.h ** 2)
-        cnt = np.where(meets, self.counts[pos], 0)
-        upper = cnt.sum(axis=1)  # points in the cells that meet the ball >= n
-        lower = np.where(far2 <= r2 * (1 - 1e-9), cnt, 0).sum(axis=1)  # cells inside <= n
-        # Accepted draws for K distinct of n are n ln(n / (n - K)) on average, with an
-        # acceptance rate of n / upper. Round 0 budgets for n = (lower + upper) / 2, round
-        # 1 (the rows round 0 left) for the sure n = lower; each adds a ~4-sigma margin.
-        # A round is a fresh stream and its rows' outcome is kept only when it has K
-        # distinct points, so each row's law stays exact; rows with too few sure points,
-        # too costly a budget, or no luck in either round go the exact way.
-        lower = lower.astype(np.float64)
-        sure = lower >= _REJECTION_MIN_RATIO * k
-        served_rows, served_picks = [], []
-        left = np.flatnonzero(sure)
-        for n_est in ((lower + upper) / 2, lower):
-            n_est = np.maximum(n_est[left], 2.0 * k)
-            need = n_est * np.log(n_est / (n_est - k))
-            cost = (need + 4 * np.sqrt(need) + 16) * upper[left] / n_est
-            rows = left[cost <= _REJECTION_MAX_BUDGET * k]
-            if rows.size == 0:
-                break
-            budget = int(np.ceil(cost[cost <= _REJECTION_MAX_BUDGET * k].max()))
-            ok, picks = self._draw(points, centres[rows], cnt[rows], pos[rows], budget, k,
-                                   rng)
-            served_rows.append(rows[ok])
-            served_picks.append(picks)
-            left = rows[~ok]
-        if not served_rows:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, k), dtype=np.int64)
-        return np.concatenate(served_rows), np.concatenate(served_picks)
-
-    def _draw(self, points: np.ndarray, centres: np.ndarray, cnt: np.ndarray,
-              pos: np.ndarray, budget: int, k: int,
-              rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """One round: ``budget`` candidates per row; the first K distinct ball points.
-
-        Returns (R,) bool rows that got K distinct points and their (R_ok, K) indices.
-        """
-        r2 = self.radius * self.radius
-        upper = cnt.sum(axis=1)
-        base = np.cumsum(upper) - upper  # row offsets in the concatenated candidate lists
-        gcum = (np.cumsum(cnt, axis=1) + base[:, None]).ravel()
-        u = np.floor(rng.random((upper.size, budget)) * upper[:, None]).astype(np.int64)
-        np.minimum(u, upper[:, None] - 1, out=u)
-        u += base[:, None]
-        j = np.searchsorted(gcum, u, side="right")  # the (row, cell) slot of each draw
-        cell_first = self.starts[pos.ravel()]
-        cand = self.order[cell_first[j] + u - (gcum[j] - cnt.ravel()[j])]
-        d2 = np.square(points[cand] - centres[:, None, :]).sum(-1)
-        cand[d2 > r2] = -1
-        # Keep the first occurrence of each accepted point: a stable sort per row puts
-        # equal values in draw order.
-        srt = np.argsort(cand, axis=1, kind="stable")
-        vals = np.take_along_axis(cand, srt, axis=1)
-        first = np.ones_like(vals, dtype=bool)
-        first[:, 1:] = vals[:, 1:] != vals[:, :-1]
-        first &= vals >= 0
-        keep = np.zeros_like(first)
-        np.put_along_axis(keep, srt, first, axis=1)
-        rank = np.cumsum(keep, axis=1)
-        ok = rank[:, -1] >= k
-        keep &= rank <= k
-        return ok, cand[ok][keep[ok]].reshape(-1, k)
 
 
 class PatchSampler:
@@ -326,7 +135,7 @@ class PatchSampler:
         self.neighbourhood = neighbourhood
         self.neighbours: tuple[int, ...] | None = None
         self._tree = cKDTree(self._points)
-        self._grids: tuple[_CellGrid | None, ...] = (None,) * scales_arr.size
+        self._grids: tuple[CellGrid | None, ...] = (None,) * scales_arr.size
         if neighbourhood == "knn":
             if radii is not None:
                 raise InputError("radii= and neighbourhood='knn' exclude each other",
@@ -352,7 +161,7 @@ class PatchSampler:
         # points (probed at 64 fixed centres); other scales enumerate every ball.
         probe = np.random.default_rng(0).integers(0, self.num_cloud_points, 64)
         self._grids = tuple(
-            _CellGrid(self._points, r) if np.median(self._tree.query_ball_point(
+            CellGrid(self._points, r) if np.median(self._tree.query_ball_point(
                 self._points[probe], r, return_length=True)) >= _GRID_MIN_RATIO * self.num_points
             else None for r in self.radii)
 
@@ -571,219 +380,3 @@ class PatchSampler:
         return PatchBatch(patches=patches, point_normals=point_normals, normals=normals,
                           plane_labels=labels, center_indices=idx.astype(np.int32),
                           shape_ids=np.zeros(idx.size, dtype=np.int32))
-
-
-def _epoch_seed(seed: int, epoch: int, *key: int) -> np.random.SeedSequence:
-    if seed < 0 or epoch < 0:
-        raise InputError(f"seed and epoch must be >= 0, got seed={seed}, epoch={epoch}")
-    return np.random.SeedSequence(int(seed), spawn_key=(int(epoch), *key))
-
-
-def epoch_center_indices(cloud_sizes: Sequence[int], *, patches_per_shape: int, seed: int,
-                         epoch: int) -> tuple[np.ndarray, np.ndarray]:
-    """The shuffled (shape, centre) pairs of one training epoch.
-
-    Draws ``patches_per_shape`` random centres per shape (without replacement, or with
-    replacement when the cloud has fewer points), then shuffles all pairs together so
-    shapes mix in every batch. A pure function of its arguments.
-
-    Args:
-      cloud_sizes: N of each shape.
-      patches_per_shape: centres per shape per epoch (PCPNet: 1000).
-      seed: non-negative run seed.
-      epoch: non-negative epoch number.
-    Returns:
-      shape_ids (T,) int64 and center_indices (T,) int64, T = shapes * patches_per_shape.
-    """
-    if patches_per_shape < 1:
-        raise InputError(f"patches_per_shape must be >= 1, got {patches_per_shape}")
-    rng = np.random.default_rng(_epoch_seed(seed, epoch, 0))
-    shape_ids, centres = [], []
-    for sid, n in enumerate(cloud_sizes):
-        centres.append(rng.choice(int(n), size=patches_per_shape,
-                                  replace=int(n) < patches_per_shape))
-        shape_ids.append(np.full(patches_per_shape, sid, dtype=np.int64))
-    if not centres:
-        raise InputError("no shapes to sample")
-    shape_ids_a = np.concatenate(shape_ids)
-    centres_a = np.concatenate(centres).astype(np.int64)
-    perm = rng.permutation(shape_ids_a.size)
-    return shape_ids_a[perm], centres_a[perm]
-
-
-def _concat_batch(parts: list[tuple[np.ndarray, PatchBatch]], size: int) -> PatchBatch:
-    """Scatters per-shape sub-batches (positions, batch) back into one batch of ``size``."""
-    fields = {}
-    for f in dataclasses.fields(PatchBatch):
-        first = getattr(parts[0][1], f.name)
-        if first is None:
-            fields[f.name] = None
-            continue
-        arr = np.empty((size, *first.shape[1:]), dtype=first.dtype)
-        for pos, part in parts:
-            arr[pos] = getattr(part, f.name)
-        fields[f.name] = arr
-    return PatchBatch(**fields)
-
-
-class TrainBatches:
-    """The batches of one training epoch over several clouds, reproducible.
-
-    The order comes from :func:`epoch_center_indices` (seeded by ``(seed, epoch)``);
-    batch b's random patch subsets come from a generator seeded by ``(seed, epoch, b)``,
-    so ``start_batch=j`` yields exactly the batches j, j+1, ... of a run from 0 without
-    sampling the skipped ones. The last partial batch is dropped.
-
-    Args:
-      samplers: one :class:`PatchSampler` per shape, all with the same scales count and
-        K, and all with or all without normals.
-      patches_per_shape: centres per shape per epoch.
-      batch_size: B.
-      seed: non-negative run seed.
-      epoch: non-negative epoch number.
-      start_batch: the first batch to yield (resuming mid-epoch).
-    Yields:
-      :class:`PatchBatch` of exactly B patches; ``shape_ids`` index ``samplers``.
-    """
-
-    def __init__(self, samplers: Sequence[PatchSampler], *, patches_per_shape: int,
-                 batch_size: int, seed: int, epoch: int, start_batch: int = 0):
-        self.samplers = list(samplers)
-        if not self.samplers:
-            raise InputError("TrainBatches needs at least one sampler")
-        if batch_size < 1:
-            raise InputError(f"batch_size must be >= 1, got {batch_size}")
-        layouts = {(len(s.scales), s.num_points, s.has_normals) for s in self.samplers}
-        if len(layouts) != 1:
-            raise InputError("samplers disagree on (number of scales, num_points, "
-                             f"has normals): {sorted(layouts)}")
-        self.batch_size = int(batch_size)
-        self.seed, self.epoch = int(seed), int(epoch)
-        self.shape_ids, self.center_indices = epoch_center_indices(
-            [s.num_cloud_points for s in self.samplers],
-            patches_per_shape=patches_per_shape, seed=seed, epoch=epoch)
-        if not 0 <= start_batch <= self.num_batches:
-            raise InputError(f"start_batch {start_batch} outside [0, {self.num_batches}]")
-        self.start_batch = int(start_batch)
-
-    @property
-    def num_batches(self) -> int:
-        """Full batches in the epoch (the partial tail is dropped)."""
-        return self.shape_ids.size // self.batch_size
-
-    def __len__(self) -> int:
-        """Batches this iterator yields (from ``start_batch`` on)."""
-        return self.num_batches - self.start_batch
-
-    def batch(self, b: int) -> PatchBatch:
-        """Batch number b of the epoch (0-based), built on its own.
-
-        Groups the batch's entries per shape, samples each group with its shape's
-        sampler, and restores the shuffled order.
-        """
-        if not 0 <= b < self.num_batches:
-            raise InputError(f"batch {b} outside [0, {self.num_batches})")
-        sl = slice(b * self.batch_size, (b + 1) * self.batch_size)
-        sids, cids = self.shape_ids[sl], self.center_indices[sl]
-        rng = np.random.default_rng(_epoch_seed(self.seed, self.epoch, 1, b))
-        parts = []
-        for sid in np.unique(sids):
-            pos = np.flatnonzero(sids == sid)
-            part = self.samplers[sid].sample(cids[pos], rng)
-            parts.append((pos, part.replace(shape_ids=np.full(pos.size, sid, np.int32))))
-        return _concat_batch(parts, self.batch_size)
-
-    def __iter__(self) -> Iterator[PatchBatch]:
-        for b in range(self.start_batch, self.num_batches):
-            yield self.batch(b)
-
-
-_END = object()
-
-
-class _Failure:
-    def __init__(self, exc: BaseException):
-        self.exc = exc
-
-
-class Prefetcher:
-    """Iterator that pulls items from a source iterator in a daemon thread.
-
-    Use as ``with prefetch(it) as batches: for batch in batches: ...`` or call
-    :meth:`close` when stopping early. An exception raised by the source is re-raised
-    in the consumer at the position where it happened.
-    """
-
-    def __init__(self, iterator: Iterable[Any], *, size: int = 2):
-        if size < 1:
-            raise InputError(f"prefetch size must be >= 1, got {size}")
-        self._source = iter(iterator)
-        self._queue: queue.Queue = queue.Queue(maxsize=size)
-        self._stop = threading.Event()
-        self._done = False
-        self._thread = threading.Thread(target=self._work, name="jaxnormals-prefetch",
-                                        daemon=True)
-        self._thread.start()
-
-    def _put(self, item: Any) -> bool:
-        while not self._stop.is_set():
-            try:
-                self._queue.put(item, timeout=0.05)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def _work(self) -> None:
-        try:
-            for item in self._source:
-                if not self._put(item):
-                    return
-        except BaseException as exc:  # noqa: BLE001 - handed to the consumer
-            self._put(_Failure(exc))
-            return
-        self._put(_END)
-
-    def __iter__(self) -> Prefetcher:
-        return self
-
-    def __next__(self) -> Any:
-        if self._done:
-            raise StopIteration
-        item = self._queue.get()
-        if item is _END:
-            self.close()
-            raise StopIteration
-        if isinstance(item, _Failure):
-            self.close()
-            raise item.exc
-        return item
-
-    def close(self) -> None:
-        """Stops the worker thread and waits for it (idempotent)."""
-        self._done = True
-        self._stop.set()
-        while True:  # unblock a worker waiting on a full queue
-            try:
-                self._queue.get_nowait()
-            except queue.Empty:
-                break
-        self._thread.join()
-
-    def __enter__(self) -> Prefetcher:
-        return self
-
-    def __exit__(self, *exc_info: Any) -> None:
-        self.close()
-
-
-def prefetch(iterator: Iterable[Any], *, size: int = 2) -> Prefetcher:
-    """Produces the items of ``iterator`` ahead of time in a background daemon thread.
-
-    Args:
-      iterator: any iterable (e.g. :class:`TrainBatches`).
-      size: how many items may wait in the bounded queue.
-    Returns:
-      a :class:`Prefetcher`: an iterator and context manager; ``close()`` stops it.
-    """
-    return Prefetcher(iterator, size=size)
