@@ -1,0 +1,67 @@
+"""The fast path's accuracy on an evaluated split, against the network alone.
+
+    python evaluate.py --ckpt default --data data/m100k --out results/test/100k
+    python bench/fast_path_on_split.py --results results/test/100k --data data/m100k
+
+`evaluate.py` scores the network at every evaluated point; this script takes those per-point
+errors (``per_cloud/<method>/<cloud>.npz``) and replaces them by the PCA error wherever the
+fast path would have answered (16-point surface variation below the model's threshold), which
+is exactly the default `predict` output since knn patches do not depend on which points go
+to the network. Prints, per category, the mean over clouds of the per-cloud angle RMSE of
+the network and of the default (fast path on), the share of points on the fast path, and the
+Average's relative change as one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from jaxnormals import baselines, io, predict
+from jaxnormals.evaluation import read_categories
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--results", type=Path, required=True, help="an evaluate.py --out folder")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--testset", default="testset_all.txt")
+    p.add_argument("--method", default="jaxnormals_shipped",
+                   help="the per_cloud folder of the model (default: the shipped model's)")
+    p.add_argument("--ckpt", default="default", help="the model whose threshold is used")
+    args = p.parse_args()
+    inference = predict.resolve_model(None if args.ckpt == "default" else args.ckpt
+                                      ).config.inference
+    names = io.read_shape_list(args.data / args.testset)
+    rows = {}
+    for name in names:
+        record = np.load(args.results / "per_cloud" / args.method / f"{name}.npz")
+        query, network = record["query_indices"], record["errors_deg"].astype(np.float64)
+        cloud = io.read_pcpnet_cloud(args.data, name)
+        normals, variation = baselines.pca_with_variation(cloud.points, query,
+                                                          k=inference.fast_neighbours)
+        truth = cloud.normals[query].astype(np.float64)
+        cos = np.abs(np.sum(normals * truth, 1)) / np.linalg.norm(truth, axis=1)
+        pca = np.degrees(np.arccos(np.clip(cos, 0, 1)))
+        flat = variation < inference.fast_variation
+        fast = np.where(flat, pca, network)
+        rows[name] = (np.sqrt(np.mean(network ** 2)), np.sqrt(np.mean(fast ** 2)), flat.mean())
+    table = {}
+    for category, clouds in read_categories(args.data, names).items():
+        values = np.array([rows[c] for c in clouds])
+        table[category] = [round(float(v), 3) for v in values.mean(axis=0)]
+        print(f"{category:10s} network {table[category][0]:6.2f}  default {table[category][1]:6.2f}"
+              f"  fast share {table[category][2]:6.1%}")
+    average = np.mean([v for v in table.values()], axis=0)
+    print(json.dumps({"results": str(args.results), "threshold": inference.fast_variation,
+                      "network_average": round(float(average[0]), 3),
+                      "default_average": round(float(average[1]), 3),
+                      "change": round(float(average[1] / average[0] - 1), 4),
+                      "fast_share": round(float(average[2]), 4), "categories": table}))
+
+
+if __name__ == "__main__":
+    main()
