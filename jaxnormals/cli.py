@@ -17,6 +17,7 @@ import os
 import sys
 from collections.abc import Sequence
 
+from jaxnormals import runtime
 from jaxnormals.errors import InputError, JaxNormalsError
 
 __all__ = ["build_parser", "main"]
@@ -165,7 +166,13 @@ def _predict(args: argparse.Namespace) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Runs the command line; returns the exit status (0 ok, 2 error, 130 interrupted)."""
+    """Runs the command line; returns the exit status (0 ok, 2 error, 130 interrupted).
+
+    Sets the process's malloc thresholds first (`runtime.tune_malloc`: without them a third
+    of a prediction's CPU time went to page faults; ``JAXNORMALS_MALLOC=default`` keeps
+    glibc's defaults).
+    """
+    runtime.tune_malloc()
     args = build_parser().parse_args(argv)
     try:
         if args.command == "predict":
