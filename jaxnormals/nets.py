@@ -150,15 +150,26 @@ def _folded_dense_bn(x: jnp.ndarray, variables: Any, i: int, dtype: Any) -> jnp.
     """Dense_i then BatchNorm_i (running statistics) as one affine map: (..., C) -> (..., W).
 
     BN(xW + b) = x (W s) + (b - mean) s + beta with s = gamma / sqrt(var + eps), computed
-    in float32 from the variables of `SharedMLP` (flax's default eps, 1e-5).
+    in float32 from the variables of `SharedMLP` (flax's default eps, 1e-5). The product
+    takes `dtype` inputs and accumulates and adds the bias in float32 (`_dot`), then
+    rounds to `dtype`.
     """
     dense = variables["params"][f"Dense_{i}"]
     bn_params = variables["params"][f"BatchNorm_{i}"]
     stats = variables["batch_stats"][f"BatchNorm_{i}"]
     scale = bn_params["scale"] * jax.lax.rsqrt(stats["var"] + 1e-5)
-    kernel = (dense["kernel"] * scale).astype(dtype)
-    bias = ((dense["bias"] - stats["mean"]) * scale + bn_params["bias"]).astype(dtype)
-    return jnp.dot(x.astype(dtype), kernel) + bias
+    bias = (dense["bias"] - stats["mean"]) * scale + bn_params["bias"]
+    return (_dot(x, dense["kernel"] * scale, dtype) + bias).astype(dtype)
+
+
+def _dot(x: jnp.ndarray, kernel: jnp.ndarray, dtype: Any) -> jnp.ndarray:
+    """x (..., C) @ kernel (C, W) with both rounded to `dtype`, as a float32 (..., W).
+
+    For bfloat16 this is also the fast product on the CPU: XLA's bf16 x bf16 -> bf16 dot
+    ran 10x slower than bf16 x bf16 -> f32 on the network's (32000, 128) x (128, 256)
+    (`bench/xla_cpu_flags.py`), which rounds the same float32 sums to bf16 at the end.
+    """
+    return jnp.dot(x.astype(dtype), kernel.astype(dtype), preferred_element_type=jnp.float32)
 
 
 class QuaternionTransformer(nn.Module):
@@ -223,11 +234,9 @@ class PlaneClassifier(nn.Module):
             p, stats = self.variables["params"], self.variables["batch_stats"]["BatchNorm_0"]
             scale = p["BatchNorm_0"]["scale"] * jax.lax.rsqrt(stats["var"] + 1e-5)
             shift = (p["point_in"]["bias"] - stats["mean"]) * scale + p["BatchNorm_0"]["bias"]
-            per_patch = jnp.dot(global_feat.astype(dtype),
-                                (p["global_in"]["kernel"] * scale).astype(dtype))
-            h = (jnp.dot(point_feats.astype(dtype), (p["point_in"]["kernel"] * scale).astype(dtype))
-                 + (per_patch + shift.astype(dtype))[..., None, :])
-            h = nn.relu(h)
+            per_patch = _dot(global_feat, p["global_in"]["kernel"] * scale, dtype) + shift
+            h = _dot(point_feats, p["point_in"]["kernel"] * scale, dtype) + per_patch[..., None, :]
+            h = nn.relu(h).astype(dtype)
         else:
             h = (nn.Dense(width, dtype=dtype, name="point_in")(point_feats)
                  + nn.Dense(width, use_bias=False, dtype=dtype, name="global_in")(global_feat)[

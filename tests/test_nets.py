@@ -1,5 +1,6 @@
 """The networks: sizes, invariances, identities and the multi-scale composition."""
 
+import re
 import types
 
 import jax
@@ -99,6 +100,20 @@ def test_bfloat16_compute_keeps_float32_outputs_and_params():
     patches, normals = plane_patches(np.random.default_rng(5), 4, 1, config.num_points)
     normal, _ = nets.apply(variables, jnp.asarray(patches), config=config)
     assert normal.dtype == jnp.float32
+
+
+def test_bfloat16_inference_products_accumulate_in_float32():
+    """bf16 x bf16 -> f32 products (rounded to bf16 after the bias): XLA's CPU dot with a
+    bf16 output ran 10x slower on the network's shapes (bench/xla_cpu_flags.py)."""
+    config = tiny_model_config(dtype="bfloat16", scales=(0.02, 0.05))
+    variables = jax.eval_shape(lambda: nets.init(jax.random.key(0), config))
+    patches = jax.ShapeDtypeStruct((4, 2, config.num_points, 3), jnp.float32)
+    text = str(jax.make_jaxpr(lambda v, p: nets.apply(v, p, config=config))(variables, patches))
+    outputs = re.findall(r":(\w+)\[([\d,]*)\] = dot_general", text)
+    assert len(outputs) >= 10
+    # Only the classifier's 1-wide logit layer (a flax Dense, as in training) keeps bf16.
+    assert {(dtype, shape.split(",")[-1]) for dtype, shape in outputs if dtype == "bf16"} <= {
+        ("bf16", "1")}
 
 
 def test_overfits_one_batch():
