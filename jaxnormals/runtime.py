@@ -3,8 +3,9 @@
 With glibc's default malloc settings, each call of the compiled network frees its
 activation buffers back to the kernel (large blocks are mmap'ed and unmapped; the heap top
 is trimmed), and the next call faults every page in again, zero-filled by the kernel: on
-the shipped model about 48,000 page faults per 64-patch batch, so that a third of a
-`jaxnormals predict` run's CPU time was system time (`bench/predict_profile.py`).
+the shipped model 48,107 page faults per 64-patch batch, and in a 50k-point
+`jaxnormals predict` 36% of the CPU time in the kernel (18.7 million faults); with these
+settings 1.8% (0.25 million): `bench/predict_profile.py`, `bench/README.md`.
 `tune_malloc` raises the three thresholds that govern this, so freed blocks stay in the
 process and are reused; the peak memory is unchanged (what is kept was in use).
 
