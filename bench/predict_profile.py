@@ -82,10 +82,16 @@ def start(cloud: Path, out: Path, env_extra: dict[str, str]) -> dict[str, Any]:
     return {"proc": proc, "stdout": stdout, "stderr": stderr, "t0": t0}
 
 
-def finish(handle: dict[str, Any]) -> dict[str, Any]:
-    """Waits for a run; its rusage figures (seconds, counts, MiB) and its own summary."""
+def wait_any(handles: dict[str, dict[str, Any]]) -> tuple[str, dict[str, Any]]:
+    """Waits for whichever run of `handles` ends first; (its name, its figures)."""
+    pid, status, usage = os.wait4(-1, 0)  # the child's own resource usage
+    name = next(n for n, h in handles.items() if h["proc"].pid == pid)
+    return name, finish(handles.pop(name), status, usage)
+
+
+def finish(handle: dict[str, Any], status: int, usage: Any) -> dict[str, Any]:
+    """A finished run's rusage figures (seconds, counts, MiB) and its own summary."""
     proc = handle["proc"]
-    _, status, usage = os.wait4(proc.pid, 0)  # the child's own resource usage
     wall = time.perf_counter() - handle["t0"]
     proc.returncode = os.waitstatus_to_exitcode(status)
     texts = []
@@ -137,9 +143,10 @@ def main() -> None:
             for group in groups:  # a group's runs go at once
                 handles = {n: start(cloud, Path(tmp) / f"out-{n}.npy", VARIANTS[n])
                            for n in group}
-                for name, handle in handles.items():
+                while handles:
+                    name, figures = wait_any(handles)
                     line = {"variant": name, "round": rnd, "points": points,
-                            "parallel": len(group), "env": VARIANTS[name], **finish(handle)}
+                            "parallel": len(group), "env": VARIANTS[name], **figures}
                     print(json.dumps(line), flush=True)
                     lines.append(line)
     summaries = []
