@@ -166,8 +166,8 @@ def _dot(x: jnp.ndarray, kernel: jnp.ndarray, dtype: Any) -> jnp.ndarray:
     """x (..., C) @ kernel (C, W) with both rounded to `dtype`, as a float32 (..., W).
 
     For bfloat16 this is also the fast product on the CPU: XLA's bf16 x bf16 -> bf16 dot
-    ran 10x slower than bf16 x bf16 -> f32 on the network's (32000, 128) x (128, 256)
-    (`bench/xla_cpu_flags.py`), which rounds the same float32 sums to bf16 at the end.
+    did 74-80 GFLOP per CPU-second on the network's (32000, 128) x (128, 256), bf16 x
+    bf16 -> f32 269-273 (AMX; `bench/xla_cpu_flags.py`, `bench/README.md`).
     """
     return jnp.dot(x.astype(dtype), kernel.astype(dtype), preferred_element_type=jnp.float32)
 
