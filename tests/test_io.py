@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import os
+import tempfile
 
 import numpy as np
 import plyfile
 import pytest
 
-from jaxnormals import io as jio
 from jaxnormals.errors import InputError
 from jaxnormals.io import (
     PointCloud,
+    pcpnet,
     read_cloud,
     read_pcpnet_cloud,
     read_shape_list,
@@ -139,8 +140,8 @@ def test_bad_token_line_found_after_many_lines(tmp_path):
 def test_cache_reused_and_invalidated(tmp_path, cloud, monkeypatch):
     write_pcpnet_cloud(tmp_path, cloud)
     calls = []
-    real = jio._parse_table
-    monkeypatch.setattr(jio, "_parse_table", lambda path, *a, **k: calls.append(path.name)
+    real = pcpnet.parse_table
+    monkeypatch.setattr(pcpnet, "parse_table", lambda path, *a, **k: calls.append(path.name)
                         or real(path, *a, **k))
     first = read_pcpnet_cloud(tmp_path, "shape100k")
     assert sorted(calls) == ["shape100k.curv", "shape100k.normals", "shape100k.pidx",
@@ -196,7 +197,7 @@ def test_unwritable_cache_is_silently_skipped(tmp_path, cloud, monkeypatch):
     def refuse(*args, **kwargs):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(jio.tempfile, "mkstemp", refuse)
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
     got = read_pcpnet_cloud(tmp_path, "shape100k")
     assert got.points.shape == (200, 3)
     assert not any(f.endswith(".npz") for f in os.listdir(tmp_path))
@@ -265,7 +266,7 @@ def test_ascii_ply_read(tmp_path):
 
 
 def test_text_comments_and_pts_header(tmp_path):
-    _write(tmp_path / "a.xyz", "# exported\n0 0 0 0 0 2\n1 1 1 0 3 0 # trailing\n")
+    _write(tmp_path / "a.xyz", "# exported\n0 0 0 0 0 1\n1 1 1 0 1 0 # trailing\n")
     got = read_cloud(tmp_path / "a.xyz")
     np.testing.assert_allclose(got.points, [[0, 0, 0], [1, 1, 1]])
     np.testing.assert_allclose(got.normals, [[0, 0, 1], [0, 1, 0]])
@@ -274,7 +275,8 @@ def test_text_comments_and_pts_header(tmp_path):
 
 
 def test_general_cloud_errors(tmp_path):
-    with pytest.raises(InputError, match=r"\.obj'.*\.ply, \.xyz, \.pts, \.txt, \.npy"):
+    with pytest.raises(InputError, match=r"\.obj'.*\.ply, \.xyz, \.pts, \.txt, \.csv, \.npy, "
+                                         r"\.las, \.laz, \.e57"):
         read_cloud(tmp_path / "a.obj")
     vertex = np.array([(0.0, 1.0)], dtype=[("u", "f4"), ("v", "f4")])
     plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")]).write(
@@ -284,17 +286,17 @@ def test_general_cloud_errors(tmp_path):
     _write(tmp_path / "junk.ply", "this is no ply\n")
     with pytest.raises(InputError, match=r"junk\.ply: malformed PLY"):
         read_cloud(tmp_path / "junk.ply")
-    _write(tmp_path / "four.txt", "0 0 0 1\n")
-    with pytest.raises(InputError, match=r"four\.txt:1: expected 3 or 6"):
-        read_cloud(tmp_path / "four.txt")
+    _write(tmp_path / "two.txt", "0 0\n")
+    with pytest.raises(InputError, match=r"two\.txt:1: expected at least 3"):
+        read_cloud(tmp_path / "two.txt")
     _write(tmp_path / "nan.xyz", "0 0 0\nnan 0 0\n")
     with pytest.raises(InputError, match=r"nan\.xyz:2: NaN"):
         read_cloud(tmp_path / "nan.xyz")
-    _write(tmp_path / "zero.xyz", "0 0 0 0 0 1\n0 0 0 0 0 0\n")
-    with pytest.raises(InputError, match=r"zero\.xyz:2: zero-length"):
+    _write(tmp_path / "zero.xyz", "x y z nx ny nz\n0 0 0 0 0 1\n0 0 0 0 0 0\n")
+    with pytest.raises(InputError, match=r"zero\.xyz:3: zero-length"):
         read_cloud(tmp_path / "zero.xyz")
-    np.save(tmp_path / "bad.npy", np.zeros((4, 4)))
-    with pytest.raises(InputError, match=r"bad\.npy: expected an \(N, 3\) or \(N, 6\)"):
+    np.save(tmp_path / "bad.npy", np.zeros((4, 2)))
+    with pytest.raises(InputError, match=r"bad\.npy: expected an \(N, C\) array"):
         read_cloud(tmp_path / "bad.npy")
     with pytest.raises(InputError, match=r"gone\.ply: file not found"):
         read_cloud(tmp_path / "gone.ply")
@@ -324,7 +326,7 @@ def test_binary_nan_rows_name_the_point(tmp_path, ext, bad_value):
 def test_write_errors(tmp_path):
     with pytest.raises(InputError, match=r"no_such_dir.*cannot write"):
         write_cloud(tmp_path / "no_such_dir" / "a.ply", np.zeros((2, 3)))
-    with pytest.raises(InputError, match="unsupported extension"):
+    with pytest.raises(InputError, match="unsupported output extension"):
         write_cloud(tmp_path / "a.obj", np.zeros((2, 3)))
     with pytest.raises(InputError, match=r"points: expected shape \(N, 3\)"):
         write_cloud(tmp_path / "a.xyz", np.zeros((2, 2)))

@@ -113,17 +113,91 @@ def oracle_table(data: bytes, columns: tuple[int, ...], *, pts_header: bool = Fa
     return arr
 
 
-def expected_cloud(values: np.ndarray | None):
-    """The (points, normals) a reader must return for oracle `values`, or None (reject)."""
+UNIT_TOLERANCE = 0.01  # the documented rule: unnamed trailing triplets within 1 +- 0.01
+NORMAL_TRIPLETS = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"),
+                   ("normalx", "normaly", "normalz"))
+
+
+def _key(name: str) -> str:
+    return name.strip().strip("\"'").removeprefix("//").strip().lower()
+
+
+def _is_number(token: bytes) -> bool:
+    try:
+        float(token)
+    except (ValueError, UnicodeDecodeError):
+        return False
+    return True
+
+
+def expected_cloud(values: np.ndarray | None, names: list[str] | None = None):
+    """What a cloud reader must return for the (R, C) float64 table `values` whose columns
+    are `names` (or unnamed): (points, normals, fields), or None (reject)."""
     if values is None:
         return None
-    normals = None
-    if values.shape[1] == 6:
-        length = np.linalg.norm(values[:, 3:], axis=1)
-        if (length <= 1e-12).any():
+    ncols = values.shape[1]
+    normals_at = None
+    if names is None:
+        xyz = [0, 1, 2]
+        names = ["x", "y", "z"] + [f"col{c + 1}" for c in range(3, ncols)]
+        if ncols >= 6:
+            with np.errstate(invalid="ignore", over="ignore"):
+                length = np.linalg.norm(values[:, -3:], axis=1)
+            if np.all(np.abs(length - 1) <= UNIT_TOLERANCE):
+                normals_at = [ncols - 3, ncols - 2, ncols - 1]
+    else:
+        keys = [_key(n) for n in names]
+        if "" in keys or len(set(keys)) != len(keys) or not {"x", "y", "z"} <= set(keys):
             return None
-        normals = (values[:, 3:] / length[:, None]).astype(np.float32)
-    return values[:, :3].astype(np.float32), normals
+        xyz = [keys.index(c) for c in "xyz"]
+        for triplet in NORMAL_TRIPLETS:
+            if set(triplet) <= set(keys):
+                normals_at = [keys.index(c) for c in triplet]
+                break
+    points = values[:, xyz]
+    if not (np.abs(points) <= F32_MAX).all():  # NaN, inf, or float32 overflow
+        return None
+    normals = None
+    if normals_at is not None:
+        raw = values[:, normals_at]
+        with np.errstate(invalid="ignore", over="ignore"):
+            length = np.linalg.norm(raw, axis=1)
+        if not (np.isfinite(length) & (length > 1e-12)).all():
+            return None
+        normals = (raw / length[:, None]).astype(np.float32)
+    fields = {names[c]: values[:, c] for c in range(ncols) if c not in xyz + (normals_at or [])}
+    return points, normals, fields
+
+
+def oracle_text_cloud(data: bytes, *, pts_header: bool = False):
+    """Plain-Python reading of a text cloud by the documented rules (delimiter from the first
+    line with a separator or two tokens, '#' comments, .pts count line, a non-numeric first row is a header),
+    then `expected_cloud`; None when the file must be rejected."""
+    for line in data.split(b"\n"):  # the delimiter: first line with a separator or 2 tokens
+        content = line.split(b"#", 1)[0]
+        sep = next((c for c in (b",", b";") if c in content), None)
+        if sep is not None:
+            data = data.replace(sep, b" ")
+            break
+        if len(content.split()) >= 2:
+            break
+    rows = [line.split(b"#", 1)[0].split() for line in data.split(b"\n")]
+    rows = [r for r in rows if r]
+    if pts_header and len(rows) > 1 and len(rows[0]) == 1:
+        rows = rows[1:]
+    names = None
+    if rows and not all(_is_number(t) for t in rows[0]):
+        names = [t.decode("utf-8", errors="replace") for t in rows[0]]
+        rows = rows[1:]
+    if not rows or len(rows[0]) < 3 or any(len(r) != len(rows[0]) for r in rows):
+        return None
+    if names is not None and len(names) != len(rows[0]):
+        return None
+    try:
+        values = np.array([[float(t) for t in r] for r in rows], dtype=np.float64)
+    except (ValueError, UnicodeDecodeError):
+        return None
+    return expected_cloud(values, names)
 
 
 def check_against(result, truth) -> None:
@@ -132,14 +206,19 @@ def check_against(result, truth) -> None:
         assert isinstance(result, InputError), "a malformed file was accepted"
         return
     assert not isinstance(result, InputError), f"a valid file was rejected: {result}"
-    points, normals = truth
-    assert result.points.dtype == np.float32 and result.points.shape == points.shape
-    np.testing.assert_array_equal(result.points, points)
+    points, normals, fields = truth
+    assert result.points.dtype in (np.float32, np.float64)
+    assert result.points.shape == points.shape
+    np.testing.assert_array_equal(result.points.astype(np.float64), points)
     assert np.isfinite(result.points).all()
     if normals is None:
         assert result.normals is None
     else:
         np.testing.assert_allclose(result.normals, normals, rtol=0, atol=2e-7)
+    if fields is not None:
+        assert list(result.fields) == list(fields)
+        for name, values in fields.items():
+            np.testing.assert_array_equal(np.asarray(result.fields[name], np.float64), values)
 
 
 # ---------------------------------------------------------------------------
@@ -159,19 +238,27 @@ formats = st.sampled_from(["{!r}", "{:.6e}", "{:g}", "{:.9f}", "{:+.3E}"])
 def text_cloud(draw, *, ext: str):
     """A well-formed text cloud: (bytes, oracle values)."""
     n = draw(st.integers(1, 12))
-    ncols = draw(st.sampled_from([3, 6]))
+    ncols = draw(st.sampled_from([3, 4, 6, 7]))
     values = np.array(draw(st.lists(st.lists(finite, min_size=ncols, max_size=ncols),
                                     min_size=n, max_size=n)), dtype=np.float64)
-    if ncols == 6:  # keep normals non-zero
-        values[:, 3] += np.where(np.linalg.norm(values[:, 3:], axis=1) < 1e-6, 1.0, 0.0)
+    unit_normals = ncols >= 6 and draw(st.booleans())
+    if unit_normals:  # unit trailing triplets: normals by the column rule
+        values[:, -3] += np.where(np.linalg.norm(values[:, -3:], axis=1) < 1e-6, 1.0, 0.0)
+        values[:, -3:] /= np.linalg.norm(values[:, -3:], axis=1, keepdims=True)
     fmt = draw(formats)
     newline = draw(st.sampled_from(["\n", "\r\n"]))
-    sep = draw(st.sampled_from([" ", "\t", "  ", " \t "]))
+    sep = draw(st.sampled_from([" ", "\t", "  ", " \t ", ",", ", ", ";"]))
     lines = []
     if draw(st.booleans()):
         lines.append("# a header comment: x y z" + (" nx ny nz" if ncols == 6 else ""))
     if ext == ".pts" and n > 1 and draw(st.booleans()):
         lines.append(str(n))
+    if draw(st.booleans()):  # a header line naming the columns
+        names = ["X", "y", "Z"] + [f"f{c}" for c in range(3, ncols)]
+        if unit_normals:
+            names[-3:] = draw(st.sampled_from([["nx", "ny", "nz"], ["Nx", "Ny", "Nz"],
+                                               ["normal_x", "normal_y", "normal_z"]]))
+        lines.append(sep.join(names))
     for row in values.tolist():
         line = sep.join(fmt.format(v) for v in row)
         if draw(st.integers(0, 4)) == 0:
@@ -245,7 +332,7 @@ def test_text_clouds_read_back_exactly(tally, ext, data):
         path = folder / f"cloud{ext}"
         path.write_bytes(raw)
         result = attempt(io.read_cloud, path, tally, "text-valid")
-    truth = expected_cloud(oracle_table(raw, (3, 6), pts_header=ext == ".pts"))
+    truth = oracle_text_cloud(raw, pts_header=ext == ".pts")
     assert truth is not None  # the generator only writes valid files
     check_against(result, truth)
 
@@ -259,7 +346,7 @@ def test_mutated_text_clouds_are_read_exactly_or_rejected_clearly(tally, ext, da
         path = folder / f"cloud{ext}"
         path.write_bytes(raw)
         result = attempt(io.read_cloud, path, tally, "text-mutated")
-    check_against(result, expected_cloud(oracle_table(raw, (3, 6), pts_header=ext == ".pts")))
+    check_against(result, oracle_text_cloud(raw, pts_header=ext == ".pts"))
     if isinstance(result, InputError) and result.line is not None:
         assert 1 <= result.line <= raw.count(b"\n") + 1
 
@@ -271,7 +358,7 @@ def test_random_bytes_never_escape_as_other_errors(tally, raw):
         path = folder / "noise.xyz"
         path.write_bytes(raw)
         result = attempt(io.read_cloud, path, tally, "text-bytes")
-    check_against(result, expected_cloud(oracle_table(raw, (3, 6))))
+    check_against(result, oracle_text_cloud(raw))
 
 
 @pytest.mark.parametrize("ext", [".xyz", ".npy"])
@@ -438,8 +525,9 @@ def test_ply_clouds_read_back_exactly(tally, data):
         path = folder / "cloud.ply"
         path.write_bytes(raw)
         result = attempt(io.read_cloud, path, tally, "ply-valid")
-    truth = expected_cloud(stored.astype(np.float64))
-    check_against(result, truth)
+    names = ["x", "y", "z", "nx", "ny", "nz"][:stored.shape[1]]
+    truth = expected_cloud(stored.astype(np.float64), names)
+    check_against(result, truth if truth is None else (*truth[:2], None))
 
 
 @SETTINGS
@@ -499,31 +587,34 @@ def test_ply_with_nan_or_without_coordinates_is_rejected(tmp_path, tally):
 
 @st.composite
 def npy_array(draw, *, valid: bool):
-    """An array to np.save and the oracle (points, normals) or None (must be rejected)."""
-    kind = "ok" if valid else draw(st.sampled_from(["shape", "dtype", "nan", "zero-normal"]))
+    """An array to np.save and the oracle (points, normals, fields) or None (must be
+    rejected). Valid kinds include zero or NaN trailing columns: fields, not normals."""
+    kind = draw(st.sampled_from(["ok", "zero-normal", "nan-field"])) if valid else \
+        draw(st.sampled_from(["shape", "dtype", "nan"]))
     n = draw(st.integers(0 if kind == "shape" else 1, 10))
-    ncols = draw(st.sampled_from([3, 6] if kind != "shape" else [1, 2, 4, 5, 7]))
+    ncols = draw(st.sampled_from([3, 4, 6, 7] if kind != "shape" else [1, 2]))
     dtype = draw(st.sampled_from(["<f4", ">f8", "<f8", "<i4", "<f2"]))
     values = np.array(draw(st.lists(st.lists(st.floats(-1e4, 1e4, width=16),
                                              min_size=ncols, max_size=ncols),
                                     min_size=n, max_size=n)), dtype=np.float64).reshape(n, ncols)
-    if ncols == 6:
-        values[:, 3] += np.where(np.linalg.norm(values[:, 3:], axis=1) < 1e-6, 1.0, 0.0)
+    if ncols >= 6 and draw(st.booleans()):  # unit trailing triplets: normals
+        values[:, -3] += np.where(np.linalg.norm(values[:, -3:], axis=1) < 1e-6, 1.0, 0.0)
+        values[:, -3:] /= np.linalg.norm(values[:, -3:], axis=1, keepdims=True)
     arr = values.astype(dtype)
     if kind == "shape" and draw(st.booleans()):
         arr = arr.reshape(-1)
     if kind == "dtype":
         arr = draw(st.sampled_from([np.array([["a", "b", "c"]]), np.zeros((2, 3), bool),
                                     np.zeros(2, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])]))
-    if kind == "nan":
+    if kind in ("nan", "nan-field"):
         arr = arr.astype(np.float32)
-        arr[draw(st.integers(0, n - 1)), draw(st.integers(0, ncols - 1))] = draw(
-            st.sampled_from([np.nan, np.inf, -np.inf]))
+        if kind == "nan-field" and ncols == 3:
+            arr = np.concatenate([arr, np.zeros((n, 1), np.float32)], axis=1)
+        col = draw(st.integers(0, 2)) if kind == "nan" else draw(st.integers(3, arr.shape[1] - 1))
+        arr[draw(st.integers(0, n - 1)), col] = draw(st.sampled_from([np.nan, np.inf, -np.inf]))
     if kind == "zero-normal":
         arr = np.zeros((n, 6), np.float32)
-    truth = None
-    if kind == "ok":
-        truth = expected_cloud(arr.astype(np.float64))
+    truth = expected_cloud(arr.astype(np.float64)) if valid else None
     return arr, truth
 
 
@@ -602,4 +693,6 @@ def test_hostile_files_do_not_crash_the_interpreter(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     lines = proc.stdout.splitlines()
     assert lines[-1] == "DONE" and len(lines) == len(files) + 1, proc.stdout
-    assert all(line.endswith("InputError") for line in lines[:-1]), proc.stdout
+    # One line of 200,000 numbers is a valid one-point cloud (x y z and extra columns).
+    assert all(line.endswith("InputError") or line == "long_line.xyz ok (1, 3)"
+               for line in lines[:-1]), proc.stdout
