@@ -1,7 +1,7 @@
 """Evaluate normal estimators on a PCPNet-layout test set and print the paper's table.
 
     python evaluate.py --ckpt runs/ms-0.01-0.03-0.05                 # built-in test split
-    python evaluate.py --ckpt runs/A --ckpt runs/B --out results/ab  # side by side
+    python evaluate.py --ckpt runs/A --ckpt default -o results/ab    # side by side
     python evaluate.py --data pcpnet/ --testset testset_all.txt --ckpt runs/A
     python evaluate.py --baselines-only                              # PCA and jet only
     python evaluate.py --ckpt runs/A --radii 0.03,0.04 --testset validationset_whitenoise.txt
@@ -26,7 +26,10 @@ from jaxnormals.errors import ConfigError, JaxNormalsError
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """The command line (see the module docstring)."""
+    from jaxnormals import flags  # no JAX
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    flags.add_version(p)
     p.add_argument("--ckpt", action="append", default=[], metavar="RUN",
                    help="training run or checkpoint folder, or 'default' for the shipped weights "
                         "(repeat to compare models)")
@@ -34,7 +37,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="PCPNet-layout folder (default: the built-in benchmark)")
     p.add_argument("--testset", default="testset_all.txt", metavar="LIST",
                    help="list file inside --data naming the test clouds")
-    p.add_argument("--out", default=None, metavar="DIR", help="output folder")
+    p.add_argument("-o", "--output", "--out", dest="out", default=None, metavar="DIR",
+                   help="output folder")
     p.add_argument("--radii", default=None, metavar="R,R,...",
                    help="run every --ckpt at these patch radii (one per scale, fractions of "
                         "the bounding-box diagonal) instead of its trained ones: a diagnostic")
@@ -50,8 +54,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="'some': one cloud per category per method; 'all': every cloud")
     p.add_argument("--recompute", action="store_true",
                    help="recompute clouds already evaluated in --out")
-    p.add_argument("--batch-size", type=int, default=64, help="patches per network call")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random patch subsets")
+    p.add_argument("--batch-size", type=flags.positive_int, default=64,
+                   help="patches per network call")
+    p.add_argument("--seed", type=flags.non_negative_int, default=0,
+                   help="seed of the random patch subsets")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p.parse_args(argv)
 
@@ -70,21 +76,33 @@ def run(args: argparse.Namespace) -> int:
     from jaxnormals import baselines, evaluation, metrics
     from jaxnormals.datasets import ensure_builtin
 
+    # Every argument is checked here, before a model is loaded or a benchmark built.
     if args.baselines_only and args.ckpt:
         raise ConfigError("--baselines-only cannot be combined with --ckpt")
     kinds = [] if args.baselines.strip().lower() == "none" else \
-        [b for b in args.baselines.split(",") if b.strip()]
+        [b.strip().lower() for b in args.baselines.split(",") if b.strip()]
+    unknown = [b for b in kinds if b not in evaluation.BASELINE_KINDS]
+    if unknown:
+        raise ConfigError(f"--baselines: unknown baseline {unknown[0]!r}; choose from "
+                          f"{', '.join(evaluation.BASELINE_KINDS)} or 'none'")
     if args.radii is not None and not args.ckpt:
         raise ConfigError("--radii applies to checkpoints: give --ckpt RUN")
     if not args.ckpt and not kinds:
         raise ConfigError("nothing to evaluate: give --ckpt RUN or some --baselines")
     k_sweep = baselines.DEFAULT_K_SWEEP if args.k_sweep is None else \
         _csv(args.k_sweep, "--k-sweep")
+    if kinds and min(k_sweep, default=0) < 3:
+        raise ConfigError(f"--k-sweep needs neighbourhood sizes >= 3, got {args.k_sweep!r}")
+    radii = None if args.radii is None else _csv(args.radii, "--radii", float)
+    if args.data is not None:
+        for path, what in ((args.data, "folder"), (os.path.join(args.data, args.testset),
+                                                   "list file")):
+            if not (os.path.isdir(path) if what == "folder" else os.path.isfile(path)):
+                raise ConfigError(f"--data/--testset: {what} {path} does not exist")
     methods = []
     if args.ckpt:
         from jaxnormals.inference import at_radii, load_model
 
-        radii = None if args.radii is None else _csv(args.radii, "--radii", float)
         names: dict[str, int] = {}
         for path in args.ckpt:
             if path == "default":  # the weights shipped inside the package

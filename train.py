@@ -4,6 +4,7 @@
     python train.py --scales 0.01,0.03,0.05                # multi-scale model
     python train.py --config configs/paper.py --scales 0.03 --data /data/pcpnet
     python train.py --scales 0.01,0.03,0.05 --init-from runs/a,runs/b,runs/c
+    python train.py --scales 0.03,0.04 --init-from default  # fine-tune the shipped weights
     python train.py --workdir runs/x --resume               # continue an interrupted run
     python train.py --set train.learning_rate=3e-4 --set model.pooling=mean
 
@@ -24,19 +25,22 @@ DEFAULT_PRESET = HERE / "configs" / "cpu.py"
 
 
 def parse_args(argv=None) -> argparse.Namespace:
+    from jaxnormals import flags  # no JAX
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    flags.add_version(p)
     p.add_argument("--config", default=str(DEFAULT_PRESET),
                    help="preset file with get_config() (default: configs/cpu.py)")
     p.add_argument("--scales", help="comma-separated patch radii (fractions of the bbox "
                    "diagonal); one trains a single-scale network, several the multi-scale model")
     p.add_argument("--data", help="PCPNet-layout folder (default: the built-in benchmark)")
     p.add_argument("--workdir", help="run folder (default: runs/<preset>-<scales>)")
-    p.add_argument("--epochs", type=int)
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--seed", type=int)
+    p.add_argument("--epochs", type=flags.positive_int)
+    p.add_argument("--batch-size", type=flags.positive_int)
+    p.add_argument("--seed", type=flags.non_negative_int)
     p.add_argument("--init-from", help="comma-separated single-scale run folders, one per "
-                   "scale; or one run with as many scales, to fine-tune it (at its radii "
-                   "or at new ones)")
+                   "scale; or one run with as many scales ('default': the shipped weights), "
+                   "to fine-tune it (at its radii or at new ones)")
     p.add_argument("--resume", action="store_true", help="continue the run in --workdir")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override any config field (repeatable)")
@@ -48,6 +52,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--num-processes", type=int, help="with --distributed: number of hosts")
     p.add_argument("--process-id", type=int, help="with --distributed: this host's index")
     return p.parse_args(argv)
+
+
+def _runs(text: str) -> str:
+    """``--init-from`` with the model name 'default' replaced by the shipped weights' folder."""
+    from jaxnormals.predict import DEFAULT_MODEL, default_model_path
+
+    return ",".join(str(default_model_path()) if r.strip() == DEFAULT_MODEL else r.strip()
+                    for r in text.split(","))
 
 
 def build_config(args: argparse.Namespace):
@@ -73,7 +85,7 @@ def build_config(args: argparse.Namespace):
     if args.seed is not None:
         overrides.append(f"train.seed={args.seed}")
     if args.init_from:
-        overrides.append(f"train.init_from={args.init_from}")
+        overrides.append(f"train.init_from={_runs(args.init_from)}")
     config = config_lib.override(config, overrides + list(args.set))
     return config_lib.validate(config)
 

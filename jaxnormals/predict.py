@@ -2,7 +2,8 @@
 
     normals = estimate_normals(points)                       # shipped weights, unoriented
     normals = estimate_normals(points, orient=True)          # + MST orientation
-    predict_file("scan.ply", "scan_normals.ply", ckpt="runs/cpu")
+    predict_file("scan.ply", "scan_normals.ply", model="runs/cpu")   # input + normals
+    predict_files(["a.laz", "scans/"], "out/")               # many files, one model load
 
 Prediction runs through `jaxnormals.inference.predict_cloud`, whose patch sampling is
 reproducible per point position: the query is cut into blocks of ``BLOCK`` consecutive
@@ -20,7 +21,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -42,8 +43,10 @@ from jaxnormals.sampling import PatchSampler
 
 __all__ = [
     "BLOCK",
+    "DEFAULT_MODEL",
     "FALLBACK_NEIGHBOURS",
     "check_cloud_geometry",
+    "check_orientation_args",
     "check_scales",
     "default_model_path",
     "estimate_normals",
@@ -51,9 +54,14 @@ __all__ = [
     "load_default_model",
     "orient_normals",
     "predict_file",
+    "predict_files",
     "predict_normals",
     "resolve_model",
 ]
+
+
+# The model name of the shipped weights, in every command (--ckpt, --init-from).
+DEFAULT_MODEL = "default"
 
 
 def default_model_path() -> Path:
@@ -76,8 +84,9 @@ def load_default_model() -> Model:
 
 
 def resolve_model(model: Model | str | os.PathLike | None) -> Model:
-    """A `Model` from a Model, a run-folder path, or None (the shipped weights)."""
-    if model is None:
+    """A `Model` from a Model, a run-folder path, or ``"default"``/None (the shipped weights;
+    a folder named default is ``./default``)."""
+    if model is None or (isinstance(model, str) and model == DEFAULT_MODEL):
         return load_default_model()
     if isinstance(model, Model):
         return model
@@ -290,7 +299,7 @@ def estimate_normals(points: np.ndarray, *, model: Model | str | os.PathLike | N
 
     Args:
       points: (N, 3) float coordinates, N >= 3, not all on one line.
-      model: a `Model`, a run-folder path, or None for the shipped weights.
+      model: a `Model`, a run-folder path, or ``"default"``/None for the shipped weights.
       orient: make the signs consistent by MST propagation (`orientation.orient_mst`),
         outward on closed surfaces.
       viewpoint: (3,) position to orient toward instead (`orientation.orient_towards`).
@@ -304,6 +313,7 @@ def estimate_normals(points: np.ndarray, *, model: Model | str | os.PathLike | N
     Raises:
       InputError: bad points or arguments. CheckpointError: no such model.
     """
+    check_orientation_args(viewpoint=viewpoint, k=k)
     m = resolve_model(model)
     normals = predict_normals(m, points, batch_size=batch_size, seed=seed, radius=radius,
                               neighbours=neighbours, progress=progress)
@@ -330,75 +340,136 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, *, orient: bool = Fa
     return np.asarray(normals, dtype=np.float32)
 
 
+def check_orientation_args(*, viewpoint: Sequence[float] | None = None, k: int = 10) -> None:
+    """Raises InputError unless `k` is a positive integer and `viewpoint` (if given) three
+    finite numbers: checked before any prediction, not after it."""
+    if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
+        raise InputError(f"k must be a positive integer, got {k!r}")
+    if viewpoint is not None:
+        try:
+            view = np.asarray(viewpoint, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            view = np.zeros(0)
+        if view.shape != (3,) or not np.isfinite(view).all():
+            raise InputError(f"viewpoint must be 3 finite numbers x, y, z, got {viewpoint!r}")
+
+
+def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, *,
+                  model: Model | str | os.PathLike | None = None,
+                  scales: Sequence[float] | None = None, columns: Sequence[str] | None = None,
+                  orient: bool = False, viewpoint: Sequence[float] | None = None, k: int = 10,
+                  batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
+                  chunk_size: int | None = 100_000, radius: float | None = None,
+                  neighbours: int | None = None, fast_variation: float | None = None,
+                  progress: bool = False,
+                  report: Callable[[dict[str, Any]], None] | None = None
+                  ) -> list[dict[str, Any]]:
+    """Predicts the normals of many clouds with one model, each written as input + normals.
+
+    Every path and argument is checked first (`io.plan_outputs`: inputs exist and are
+    readable formats, outputs writable and never an input; then `k`, `viewpoint`,
+    `columns`, `radius`, `neighbours`, `fast_variation`), then the model is loaded once
+    (and `scales` checked), then each cloud is read, predicted and written (atomically)
+    in turn. An error stops at that cloud: the clouds before it are written, nothing of
+    it or after it.
+
+    Args:
+      inputs: cloud files, or folders of them.
+      output: the output file (one input) or folder; see `io.plan_outputs`.
+      model: a `Model`, a run-folder path, ``"default"`` or None for the shipped weights.
+      scales: the patch scales expected, or None; must equal the model's.
+      columns: the name of every column of text/``.npy`` inputs (see `io.read_cloud`).
+      orient, viewpoint, k: see `orient_normals`.
+      batch_size, seed, chunk_size, radius, neighbours, fast_variation, progress: see
+        `predict_normals`.
+      report: called with each cloud's summary as soon as it is written.
+    Returns:
+      one summary dict per cloud: input, output, points, model, scales, seconds,
+      points_per_second, neighbourhood (`neighbourhood_summary`: the rule, radii and patch
+      sizes used, warnings, fast_share).
+    Raises:
+      InputError: a bad path or argument, unreadable/invalid input, mismatched scales.
+      CheckpointError: no such model.
+    """
+    jobs = io.plan_outputs(inputs, output)
+    check_orientation_args(viewpoint=viewpoint, k=k)
+    _check_patch_args(radius=radius, neighbours=neighbours, fast_variation=fast_variation)
+    if columns is not None:
+        columns = io.check_column_names(columns, source="--columns")
+        other = next((src for src, _ in jobs
+                      if src.suffix.lower() not in io.COLUMN_EXTENSIONS), None)
+        if other is not None:
+            raise InputError(f"--columns names the columns of text and .npy files, not of "
+                             f"{other.suffix} files", path=other)
+    m = resolve_model(model)
+    check_scales(m, scales)
+    summaries = []
+    for src, dst in jobs:
+        cloud = io.read_cloud(src, columns=columns)
+        start = time.perf_counter()
+        used: dict[str, Any] = {}
+        normals = predict_normals(m, cloud.points, batch_size=batch_size, seed=seed,
+                                  chunk_size=chunk_size, radius=radius, neighbours=neighbours,
+                                  fast_variation=fast_variation, progress=progress,
+                                  name=src, summary=used)
+        normals = orient_normals(cloud.points, normals, orient=orient, viewpoint=viewpoint, k=k)
+        seconds = time.perf_counter() - start
+        io.save_cloud(dst, io.with_normals(cloud, normals), make_parents=True)
+        n = cloud.points.shape[0]
+        summary = {"input": str(src), "output": str(dst), "points": n, "model": m.name,
+                   "scales": m.scales, "seconds": seconds,
+                   "points_per_second": n / seconds if seconds > 0 else float("inf"),
+                   "neighbourhood": used}
+        if report is not None:
+            report(summary)
+        summaries.append(summary)
+    return summaries
+
+
+def _check_patch_args(*, radius: float | None, neighbours: int | None,
+                      fast_variation: float | None) -> None:
+    """Raises InputError for a bad neighbourhood override or fast-path threshold, before
+    any work (`predict_normals` checks them again, per cloud)."""
+    if radius is not None and not (isinstance(radius, int | float) and 0 < radius < math.inf):
+        raise InputError(f"radius must be a finite number > 0, got {radius}")
+    if neighbours is not None and (isinstance(neighbours, bool) or int(neighbours) != neighbours
+                                   or neighbours < 1):
+        raise InputError(f"neighbours must be a positive integer, got {neighbours}")
+    if fast_variation is not None and not 0 <= fast_variation <= 1 / 3:
+        raise InputError(f"fast_variation must be in [0, 1/3], got {fast_variation}")
+
+
 def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, *,
                  model: Model | str | os.PathLike | None = None,
-                 scales: Sequence[float] | None = None, orient: bool = False,
-                 viewpoint: Sequence[float] | None = None, k: int = 10,
+                 scales: Sequence[float] | None = None, columns: Sequence[str] | None = None,
+                 orient: bool = False, viewpoint: Sequence[float] | None = None, k: int = 10,
                  batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
                  chunk_size: int | None = 100_000, radius: float | None = None,
                  neighbours: int | None = None, fast_variation: float | None = None,
                  progress: bool = False) -> dict[str, Any]:
     """Reads a cloud, predicts its normals and writes the cloud with them.
 
-    Formats by extension (see `io.read_cloud` / `io.write_cloud`): ``.ply`` (adds nx ny nz
-    properties), ``.xyz``/``.pts``/``.txt`` (six columns), ``.npy`` ((N, 6) float32).
-    Normals already in the input are replaced. The output is written atomically at the
-    end: an error or an interrupt leaves neither an output nor a temporary file.
+    The output is the input plus normals (`io.save_cloud`): every PLY property, element
+    and comment, every text column, every LAS dimension, in the input's precision; the
+    format follows the output's extension. Normals already in the input are replaced.
+    The output is written atomically at the end: an error or an interrupt leaves neither
+    an output nor a temporary file. The output is never the input.
 
     Args:
       input_path: the cloud to read.
-      output_path: the file to write (its folder must exist).
-      model: a `Model`, a run-folder path, or None for the shipped weights.
-      scales: the patch scales expected, or None; must equal the model's.
-      orient, viewpoint, k: see `orient_normals`.
-      batch_size, seed, chunk_size, radius, neighbours, fast_variation, progress: see
-        `predict_normals`.
+      output_path: the file to write, or an existing folder (the input's name there).
+      model, scales, columns, orient, viewpoint, k, batch_size, seed, chunk_size, radius,
+        neighbours, fast_variation, progress: see `predict_files`.
     Returns:
-      a summary dict: points, model, scales, seconds, points_per_second, neighbourhood
-      (`neighbourhood_summary`: the rule, radii and patch sizes used, warnings).
+      a summary dict: input, output, points, model, scales, seconds, points_per_second,
+      neighbourhood (`neighbourhood_summary`: the rule, radii and patch sizes used,
+      warnings).
     Raises:
       InputError: unreadable/invalid input, unwritable output, mismatched scales.
       CheckpointError: no such model.
     """
-    output_path = Path(output_path)
-    _check_output(output_path)
-    _check_input(Path(input_path))
-    m = resolve_model(model)
-    check_scales(m, scales)
-    cloud = io.read_cloud(input_path)
-    start = time.perf_counter()
-    used: dict[str, Any] = {}
-    normals = predict_normals(m, cloud.points, batch_size=batch_size, seed=seed,
-                              chunk_size=chunk_size, radius=radius, neighbours=neighbours,
-                              fast_variation=fast_variation, progress=progress,
-                              name=input_path, summary=used)
-    normals = orient_normals(cloud.points, normals, orient=orient, viewpoint=viewpoint, k=k)
-    seconds = time.perf_counter() - start
-    io.write_cloud(output_path, cloud.points, normals)
-    n = cloud.points.shape[0]
-    return {"points": n, "model": m.name, "scales": m.scales, "seconds": seconds,
-            "points_per_second": n / seconds if seconds > 0 else float("inf"),
-            "neighbourhood": used}
-
-
-def _check_input(path: Path) -> None:
-    """Fails early (before loading a model) on an input that cannot be read."""
-    if path.suffix.lower() not in io.CLOUD_EXTENSIONS:
-        raise InputError(f"unsupported extension {path.suffix!r}; supported: "
-                         f"{', '.join(io.CLOUD_EXTENSIONS)}", path=path)
-    if not path.is_file():
-        raise InputError("file not found" if not path.exists() else "not a file", path=path)
-
-
-def _check_output(path: Path) -> None:
-    """Fails early (before any prediction) on an output that cannot be written."""
-    if path.suffix.lower() not in io.CLOUD_EXTENSIONS:
-        raise InputError(f"unsupported output extension {path.suffix!r}; supported: "
-                         f"{', '.join(io.CLOUD_EXTENSIONS)}", path=path)
-    if path.is_dir():
-        raise InputError("output is a folder, not a file", path=path)
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise InputError(f"cannot write output: folder {folder} does not exist", path=path)
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise InputError(f"cannot write output: folder {folder} is not writable", path=path)
+    return predict_files([input_path], output_path, model=model, scales=scales,
+                         columns=columns, orient=orient, viewpoint=viewpoint, k=k,
+                         batch_size=batch_size, seed=seed, chunk_size=chunk_size,
+                         radius=radius, neighbours=neighbours, fast_variation=fast_variation,
+                         progress=progress)[0]

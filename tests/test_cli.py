@@ -104,9 +104,15 @@ def _ply_without_xyz(path: Path) -> None:
      r"at least 3 points"),
     (lambda d: _ply_without_xyz(d / "a.ply"), ["a.ply", "-o", "o.ply"], r"lacks x/y/z"),
     (lambda d: None, ["c.xyz", "-o", "missing/o.xyz"], r"folder missing does not exist"),
-    (lambda d: (d / "sub").mkdir(), ["c.xyz", "-o", "sub"], r"unsupported output extension"),
-    (lambda d: (d / "sub.xyz").mkdir(), ["c.xyz", "-o", "sub.xyz"], r"is a folder"),
+    (lambda d: (d / "f.xyz").write_text("0 0 0\n"), ["c.xyz", "-o", "f.xyz/o.xyz"],
+     r"folder f\.xyz is not a folder"),
     (lambda d: None, ["c.xyz", "-o", "o.off"], r"unsupported output extension"),
+    (lambda d: None, ["c.xyz", "-o", "o.e57"], r"writing \.e57 is not supported"),
+    (lambda d: None, ["c.xyz", "c.xyz", "-o", "out"], r"c\.xyz and c\.xyz would both be"),
+    (lambda d: (d / "empty").mkdir(), ["empty", "-o", "out"], r"empty: no point cloud file"),
+    (lambda d: None, ["c.xyz", "-o", "o.xyz", "--columns", "x,y,q"], r"name no z column"),
+    (lambda d: _ply_without_xyz(d / "a.ply"), ["a.ply", "-o", "o.ply", "--columns", "x,y,z"],
+     r"--columns names the columns of text and \.npy files"),
     (lambda d: None, ["c.xyz", "-o", "o.xyz", "--scales", "0.02"], r"trained with scales"),
     (lambda d: None, ["c.xyz", "-o", "o.xyz", "--ckpt", "no_run"], r"no_run does not exist"),
 ])
@@ -193,3 +199,206 @@ def test_export_errors_are_clear(tmp_path, model_dir, capsys):
     assert cli.main(["export", model_dir, "-o", model_dir]) == 2
     assert "one of the runs read" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+# --- The cases of issue 18: each failed before (data changed, refused, or overwritten). ------
+
+def _coloured_mesh_ply(path: Path, points: np.ndarray, *, text: bool = False) -> np.ndarray:
+    n = len(points)
+    vertex = np.zeros(n, dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), ("red", "u1"),
+                                ("green", "u1"), ("blue", "u1"), ("intensity", "f4")])
+    for i, c in enumerate("xyz"):
+        vertex[c] = points[:, i]
+    vertex["red"] = np.arange(n) % 256
+    vertex["intensity"] = np.linspace(0, 1, n)
+    faces = np.zeros(2, dtype=[("vertex_indices", "i4", (3,))])
+    faces["vertex_indices"] = [[0, 1, 2], [1, 2, 3]]
+    plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex"),
+                     plyfile.PlyElement.describe(faces, "face")], text=text,
+                    comments=["from a scanner"]).write(str(path))
+    return vertex
+
+
+def test_ply_colours_extra_properties_and_faces_survive_predict(tmp_path, model_dir, cloud):
+    vertex = _coloured_mesh_ply(tmp_path / "mesh.ply", cloud.astype(np.float64))
+    assert _run(tmp_path / "mesh.ply", "-o", tmp_path / "out.ply", "--ckpt", model_dir) == 0
+    out = plyfile.PlyData.read(str(tmp_path / "out.ply"))
+    assert out.comments == ["from a scanner"] and [e.name for e in out.elements] == [
+        "vertex", "face"]
+    got = out["vertex"].data
+    assert got.dtype.names == (*vertex.dtype.names, "nx", "ny", "nz")
+    for name in vertex.dtype.names:
+        np.testing.assert_array_equal(got[name], vertex[name])
+    want = predict.predict_normals(predict.resolve_model(model_dir), cloud.astype(np.float64))
+    np.testing.assert_allclose(np.stack([got["nx"], got["ny"], got["nz"]], axis=1), want,
+                               atol=1e-6)
+    assert len(out["face"].data) == 2
+
+
+def test_xyzrgb_with_a_black_point_keeps_its_colours(tmp_path, model_dir, cloud):
+    rgb = np.random.default_rng(0).integers(0, 256, (len(cloud), 3))
+    rgb[0] = 0  # a black point: once rejected as a "zero-length normal"
+    np.savetxt(tmp_path / "scan.xyz", np.hstack([cloud, rgb]), fmt="%.6f %.6f %.6f %d %d %d")
+    assert _run(tmp_path / "scan.xyz", "-o", tmp_path / "out.xyz", "--ckpt", model_dir) == 0
+    rows = np.loadtxt(tmp_path / "out.xyz")
+    assert rows.shape == (len(cloud), 9)
+    np.testing.assert_array_equal(rows[:, 3:6], rgb)
+    np.testing.assert_allclose(np.linalg.norm(rows[:, 6:], axis=1), 1, atol=1e-6)
+
+
+def test_1e6_offset_changes_neither_coordinates_nor_normals(tmp_path, model_dir, cloud):
+    base = cloud.astype(np.float64) * 10  # a 20 m sphere
+    _coloured_mesh_ply(tmp_path / "local.ply", base)
+    vertex = _coloured_mesh_ply(tmp_path / "geo.ply", base + [1e6, 2e6, 100.0])
+    for name in ("local", "geo"):
+        assert _run(tmp_path / f"{name}.ply", "-o", tmp_path / f"{name}_n.ply",
+                    "--ckpt", model_dir) == 0
+    geo = plyfile.PlyData.read(str(tmp_path / "geo_n.ply"))["vertex"].data
+    for c in "xyz":
+        assert geo[c].dtype == np.dtype("<f8") and geo[c].tobytes() == vertex[c].tobytes()
+    local = plyfile.PlyData.read(str(tmp_path / "local_n.ply"))["vertex"].data
+    for c in ("nx", "ny", "nz"):  # float32 patches relative to each centre: same normals
+        np.testing.assert_allclose(geo[c], local[c], atol=1e-5)
+
+
+def test_text_output_keeps_every_digit(tmp_path, model_dir, cloud):
+    pts = cloud.astype(np.float64) * 1e-4 + 0.5  # a 0.2 mm cloud: '%.6f' kept ~200 values
+    np.savetxt(tmp_path / "mm.txt", pts, fmt="%.17g")
+    assert _run(tmp_path / "mm.txt", "-o", tmp_path / "out.txt", "--ckpt", model_dir) == 0
+    back = np.loadtxt(tmp_path / "out.txt")
+    np.testing.assert_array_equal(back[:, :3], pts)
+
+
+@pytest.mark.parametrize("spelling", ["same", "dotted", "link"])
+def test_output_equal_to_the_input_is_refused(tmp_path, model_dir, cloud, capsys, spelling):
+    (tmp_path / "sub").mkdir()
+    src = tmp_path / "sub" / "c.xyz"
+    np.savetxt(src, cloud)
+    before = src.read_bytes()
+    dst = {"same": src, "dotted": tmp_path / "sub" / ".." / "sub" / "c.xyz",
+           "link": tmp_path / "link.xyz"}[spelling]
+    if spelling == "link":
+        os.symlink(src, dst)
+    assert _run(src, "-o", dst, "--ckpt", model_dir) == 2
+    assert "the output is the input file" in capsys.readouterr().err
+    assert src.read_bytes() == before
+    assert _run(src, "-o", tmp_path / "sub", "--ckpt", model_dir) == 2  # its own folder
+    assert src.read_bytes() == before
+
+
+def test_output_folder_takes_the_input_name(tmp_path, model_dir, cloud):
+    np.savetxt(tmp_path / "c.xyz", cloud)
+    (tmp_path / "out").mkdir()
+    assert _run(tmp_path / "c.xyz", "-o", tmp_path / "out", "--ckpt", model_dir) == 0
+    assert io.read_cloud(tmp_path / "out" / "c.xyz").normals.shape == (len(cloud), 3)
+    assert _run(tmp_path / "c.xyz", "-o", f"{tmp_path / 'new'}/", "--ckpt", model_dir) == 0
+    assert (tmp_path / "new" / "c.xyz").is_file()
+
+
+def test_comma_separated_text_with_a_header(tmp_path, model_dir, cloud):
+    lines = ["X,Y,Z,Intensity"] + [f"{x!r},{y!r},{z!r},{i}" for i, (x, y, z) in
+                                   enumerate(cloud.astype(np.float64).tolist())]
+    (tmp_path / "scan.csv").write_text("\n".join(lines) + "\n")
+    assert _run(tmp_path / "scan.csv", "-o", tmp_path / "out.csv", "--ckpt", model_dir) == 0
+    out = (tmp_path / "out.csv").read_text().splitlines()
+    assert out[0] == "X,Y,Z,Intensity,nx,ny,nz"
+    assert [row.split(",")[:4] for row in out[1:]] == [row.split(",") for row in lines[1:]]
+
+
+def test_explicit_columns(tmp_path, model_dir, cloud):
+    rgb = np.full((len(cloud), 3), 0.5)
+    np.savetxt(tmp_path / "c.txt", np.hstack([rgb, cloud]))
+    assert _run(tmp_path / "c.txt", "-o", tmp_path / "o.txt", "--ckpt", model_dir,
+                "--columns", "r,g,b,x,y,z") == 0
+    back = io.read_cloud(tmp_path / "o.txt", columns=["r", "g", "b", "x", "y", "z", "nx", "ny",
+                                                       "nz"])
+    np.testing.assert_allclose(back.points, cloud, atol=1e-6)
+    np.testing.assert_array_equal(back.fields["g"], 0.5)
+
+
+def test_ckpt_default_names_the_shipped_weights(tmp_path, model_dir, cloud, monkeypatch):
+    monkeypatch.setattr(predict, "default_model_path", lambda: Path(model_dir))
+    np.savetxt(tmp_path / "c.xyz", cloud)
+    assert _run(tmp_path / "c.xyz", "-o", tmp_path / "o.xyz", "--ckpt", "default",
+                "--scales", "0.05") == 0
+    want = predict.predict_normals(predict.resolve_model(model_dir),
+                                   io.read_cloud(tmp_path / "c.xyz").points)
+    np.testing.assert_allclose(io.read_cloud(tmp_path / "o.xyz").normals, want, atol=1e-6)
+
+
+def test_lists_are_comma_separated(capsys):
+    args = cli.build_parser().parse_args(["predict", "a.ply", "b.ply", "-o", "out", "--scales",
+                                          "0.03, 0.04", "--viewpoint", "0,0,10"])
+    assert args.scales == (0.03, 0.04) and args.viewpoint == (0.0, 0.0, 10.0)
+    assert args.inputs == ["a.ply", "b.ply"]
+    for bad in ("0.03,,0.04", "0.03,-1", "x"):
+        with pytest.raises(SystemExit):
+            cli.build_parser().parse_args(["predict", "a.ply", "-o", "o.ply", "--scales", bad])
+    assert "--scales" in capsys.readouterr().err
+
+
+def test_version(capsys):
+    from importlib import metadata
+
+    with pytest.raises(SystemExit) as info:
+        cli.main(["--version"])
+    assert info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"jaxnormals {metadata.version('jaxnormals')}"
+
+
+def test_many_files_and_a_folder_load_the_model_once(tmp_path, model_dir, cloud, monkeypatch,
+                                                    capsys):
+    (tmp_path / "folder").mkdir()
+    np.savetxt(tmp_path / "folder" / "a.xyz", cloud)
+    np.save(tmp_path / "folder" / "b.npy", cloud[::2])
+    (tmp_path / "folder" / "notes.md").write_text("not a cloud")
+    _coloured_mesh_ply(tmp_path / "c.ply", cloud.astype(np.float64))
+    loads = []
+    real = predict.load_model
+    monkeypatch.setattr(predict, "load_model", lambda *a, **k: loads.append(a) or real(*a, **k))
+    code = cli.main(["predict", str(tmp_path / "c.ply"), str(tmp_path / "folder"), "-o",
+                     str(tmp_path / "out"), "--ckpt", model_dir, "--no-progress"])
+    assert code == 0 and len(loads) == 1
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.xyz", "b.npy", "c.ply"]
+    printed = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[0] for line in printed] == [
+        str(tmp_path / "out" / n) for n in ("c.ply", "a.xyz", "b.npy")]
+    model = predict.resolve_model(model_dir)
+    for name, pts in (("a.xyz", cloud), ("b.npy", cloud[::2])):
+        np.testing.assert_allclose(io.read_cloud(tmp_path / "out" / name).normals,
+                                   predict.predict_normals(model, pts), atol=1e-6)
+
+
+def test_every_path_is_checked_before_the_model_loads(tmp_path, cloud, monkeypatch, capsys):
+    np.savetxt(tmp_path / "a.xyz", cloud)
+    monkeypatch.setattr(predict, "resolve_model", lambda m: pytest.fail("model loaded"))
+    code = cli.main(["predict", str(tmp_path / "a.xyz"), str(tmp_path / "gone.ply"), "-o",
+                     str(tmp_path / "out"), "--no-progress"])
+    assert code == 2 and "gone.ply: file not found" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_laz_through_predict(tmp_path, model_dir, cloud):
+    laspy = pytest.importorskip("laspy")
+    header = laspy.LasHeader(point_format=1, version="1.4")
+    header.offsets, header.scales = [650_000.0, 5_000_000.0, 0.0], [1e-4] * 3
+    las = laspy.LasData(header)
+    pts = cloud.astype(np.float64) * 5 + [650_000.0, 5_000_000.0, 50.0]
+    las.x, las.y, las.z = pts.T
+    las.classification = np.arange(len(cloud)) % 7
+    las.intensity = np.arange(len(cloud)) * 3
+    las.write(tmp_path / "tile.laz")
+    assert _run(tmp_path / "tile.laz", "-o", tmp_path / "out", "--ckpt", model_dir) == 0
+    out = laspy.read(tmp_path / "out" / "tile.laz")
+    for dim in ("X", "Y", "Z", "classification", "intensity"):
+        np.testing.assert_array_equal(out[dim], las[dim])
+    normals = np.stack([out.NormalX, out.NormalY, out.NormalZ], axis=1)
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-6)
+
+
+def test_missing_las_extra_is_reported_before_the_model_loads(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "laspy", None)
+    (tmp_path / "a.laz").write_bytes(b"LASF")
+    monkeypatch.setattr(predict, "resolve_model", lambda m: pytest.fail("model loaded"))
+    assert _run(tmp_path / "a.laz", "-o", tmp_path / "a.ply") == 2
+    assert "pip install 'jaxnormals[las]'" in capsys.readouterr().err

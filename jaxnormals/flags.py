@@ -1,0 +1,105 @@
+"""Argument types shared by ``jaxnormals``, ``train.py`` and ``evaluate.py``: one syntax.
+
+Lists are comma-separated (``--scales 0.03,0.04``), models are run folders or ``default``
+(the shipped weights), and every value is checked when the command line is parsed, before
+any work. Importing this module does not import JAX.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+from importlib import metadata
+
+__all__ = ["add_version", "column_names", "comma_list", "finite_float", "non_negative_int",
+           "positive_float", "positive_int", "version", "viewpoint"]
+
+
+def version() -> str:
+    """The installed distribution's version (importlib.metadata), else the package's."""
+    try:
+        return metadata.version("jaxnormals")
+    except metadata.PackageNotFoundError:
+        from jaxnormals import __version__
+
+        return __version__
+
+
+def add_version(parser: argparse.ArgumentParser) -> None:
+    """Adds ``--version`` (prints ``jaxnormals X.Y.Z`` and exits)."""
+    parser.add_argument("--version", action="version", version=f"jaxnormals {version()}")
+
+
+def _integer(text: str, minimum: int, what: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = minimum - 1
+    if value < minimum:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1."""
+    return _integer(text, 1, "a positive integer")
+
+
+def non_negative_int(text: str) -> int:
+    """An integer >= 0."""
+    return _integer(text, 0, "a non-negative integer")
+
+
+def finite_float(text: str) -> float:
+    """A finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0."""
+    value = finite_float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def comma_list(item: Callable[[str], object], *, length: int | None = None,
+               what: str = "values") -> Callable[[str], tuple]:
+    """An argparse type for ``a,b,c`` (spaces allowed around items), each parsed by `item`.
+
+    Args:
+      item: the type of one item (raises argparse.ArgumentTypeError or ValueError).
+      length: the number of items required, or None for one or more.
+      what: how to name the items in messages.
+    """
+    def parse(text: str) -> tuple:
+        parts = [p.strip() for p in text.split(",")]
+        if not any(parts) or (length is None and "" in parts):
+            raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}")
+        if length is not None and len(parts) != length:
+            raise argparse.ArgumentTypeError(f"expected {length} comma-separated {what}, "
+                                             f"got {text!r}")
+        try:
+            return tuple(item(p) for p in parts)
+        except (argparse.ArgumentTypeError, ValueError) as exc:
+            raise argparse.ArgumentTypeError(f"in {text!r}: {exc}") from None
+
+    parse.__name__ = f"comma-separated {what}"
+    return parse
+
+
+def _name(text: str) -> str:
+    if not text or any(c.isspace() for c in text):
+        raise argparse.ArgumentTypeError(f"bad column name {text!r}")
+    return text
+
+
+viewpoint = comma_list(finite_float, length=3, what="numbers x,y,z")
+column_names = comma_list(_name, what="column names")
