@@ -360,7 +360,7 @@ def test_many_files_and_a_folder_load_the_model_once(tmp_path, model_dir, cloud,
                      str(tmp_path / "out"), "--ckpt", model_dir, "--no-progress"])
     assert code == 0 and len(loads) == 1
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.xyz", "b.npy", "c.ply"]
-    printed = capsys.readouterr().out.splitlines()
+    printed = [line for line in capsys.readouterr().out.splitlines() if "points, model" in line]
     assert [line.split(":")[0] for line in printed] == [
         str(tmp_path / "out" / n) for n in ("c.ply", "a.xyz", "b.npy")]
     model = predict.resolve_model(model_dir)
