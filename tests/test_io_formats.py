@@ -7,6 +7,7 @@ NPY, LAS/LAZ (laspy) and E57 (pye57), and the message when the optional extra is
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 import numpy as np
@@ -235,6 +236,20 @@ def test_laz_comes_back_with_points_classification_intensity_and_normals(tmp_pat
     twice = laspy.read(tmp_path / f"twice{ext}")
     assert list(twice.point_format.extra_dimension_names) == ["NormalX", "NormalY", "NormalZ"]
     np.testing.assert_array_equal(twice.NormalZ, -normals[:, 2])
+
+
+def test_las_writes_changed_coordinates_and_fields(tmp_path):
+    laspy = pytest.importorskip("laspy")
+    src = _laz(tmp_path / "in.laz")
+    cloud = io.read_cloud(tmp_path / "in.laz")
+    moved = dataclasses.replace(cloud, points=cloud.points + [0.5, 0.0, 0.0], fields={
+        **cloud.fields, "classification": np.full(N, 2, np.uint8)})
+    io.save_cloud(tmp_path / "moved.laz", moved)
+    out = laspy.read(tmp_path / "moved.laz")
+    np.testing.assert_allclose(np.asarray(out.x), np.asarray(src.x) + 0.5, atol=1e-9)
+    np.testing.assert_array_equal(out.Y, src.Y)
+    np.testing.assert_array_equal(out.classification, 2)
+    np.testing.assert_array_equal(out.intensity, src.intensity)
 
 
 def test_las_output_needs_a_las_input(tmp_path):

@@ -117,12 +117,11 @@ def las_bytes(cloud: Cloud, ext: str) -> bytes:
         raise InputError("LAS/LAZ output needs a LAS/LAZ input of as many points (its header, "
                          "scales and offsets are reused); write .ply, .xyz or .npy instead")
     src = layout.las
-    out = laspy.LasData(copy.deepcopy(src.header))
-    out.points = src.points.copy()
+    out = laspy.LasData(copy.deepcopy(src.header), points=src.points.copy())  # scale-aware
     pts = np.asarray(cloud.points, dtype=np.float64)
-    for axis, name in enumerate("xyz"):
-        if not np.array_equal(np.asarray(src[name]), pts[:, axis]):
-            out[name] = pts[:, axis]
+    for axis, name in enumerate("xyz"):  # the scaled coordinates are attributes, not keys
+        if not np.array_equal(np.asarray(getattr(src, name)), pts[:, axis]):
+            setattr(out, name, pts[:, axis])
     dims = list(src.point_format.dimension_names)
     for name, values in cloud.fields.items():
         if name in dims and not np.array_equal(np.asarray(src[name]), values):
