@@ -22,6 +22,7 @@ the command all call it; `predict_normals` is its checked, chunked form for whol
 
 from jaxnormals.inference.clouds import MIN_PATCH_POINTS, neighbourhood_summary, predict_normals
 from jaxnormals.inference.models import (
+    DEFAULT_MODEL,
     Model,
     at_radii,
     average_models,
@@ -48,6 +49,7 @@ __all__ = [
     "BLOCK",
     "CHUNK_FROM_WIDTH",
     "DEFAULT_BATCH_SIZE",
+    "DEFAULT_MODEL",
     "FALLBACK_NEIGHBOURS",
     "INFERENCE_CHUNK",
     "MIN_PATCH_POINTS",

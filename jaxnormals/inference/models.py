@@ -158,9 +158,14 @@ def load_default_model() -> Model:
     return dataclasses.replace(load_model(path), name="default")
 
 
+# The model name of the shipped weights, in every command (--ckpt, --init-from).
+DEFAULT_MODEL = "default"
+
+
 def resolve_model(model: Model | str | os.PathLike | None) -> Model:
-    """A `Model` from a Model, a run-folder path, or None (the shipped weights)."""
-    if model is None:
+    """A `Model` from a Model, a run-folder path, or ``"default"``/None (the shipped weights;
+    a folder named default is ``./default``)."""
+    if model is None or (isinstance(model, str) and model == DEFAULT_MODEL):
         return load_default_model()
     if isinstance(model, Model):
         return model
