@@ -6,20 +6,26 @@ A run folder holds everything needed to rebuild and use a model:
     RUN/checkpoints/last/STEP  the latest train states (orbax; the newest two kept)
     RUN/checkpoints/best/STEP  the train state with the lowest validation RMSE
     RUN/metrics.jsonl          one JSON object per logged step / epoch
+    RUN/lock                   held (flock) by the training process using the folder
 
 Orbax writes each checkpoint into a temporary folder and renames it when complete, so a
-process killed mid-save leaves the previous checkpoint intact and restorable.
+process killed mid-save leaves the previous checkpoint intact and restorable. `run_lock`
+keeps a second training process out of a folder in use; the kernel releases the lock when
+its holder dies, however it dies.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import json
 import os
 import shutil
+import socket
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +40,11 @@ from jaxnormals.errors import CheckpointError, ConfigError
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 INFO_FILE = "model_info.json"
+LOCK_FILE = "lock"
+
+
+class RunFolderBusy(CheckpointError):
+    """Another live process holds the run folder's lock (`run_lock`)."""
 
 
 def run_paths(run_dir: str | os.PathLike) -> dict[str, Path]:
@@ -42,6 +53,56 @@ def run_paths(run_dir: str | os.PathLike) -> dict[str, Path]:
     return {"root": root, "config": root / CONFIG_FILE, "info": root / INFO_FILE,
             "last": root / "checkpoints" / "last", "best": root / "checkpoints" / "best",
             "metrics": root / "metrics.jsonl"}
+
+
+@contextlib.contextmanager
+def run_lock(run_dir: str | os.PathLike, *, process_index: int = 0) -> Iterator[Path]:
+    """Holds the run folder's lock for the duration of the ``with`` block.
+
+    An exclusive ``flock`` on ``RUN/lock`` (created with the folder if needed), kept on an
+    open file: the kernel drops it when the file is closed or the process dies (SIGKILL
+    included), so a killed run never leaves the folder stuck. The holder writes
+    "PID HOST" into the file for the refusal message. The file itself stays behind
+    (harmless: only the lock on it counts).
+
+    Args:
+      run_dir: the run folder.
+      process_index: this process's index in a multi-process run; process 0 takes
+        ``RUN/lock`` (which a second run refuses on), process i > 0 ``RUN/lock.process<i>``,
+        so the processes of one run do not refuse one another.
+    Yields:
+      the lock file's path.
+    Raises:
+      RunFolderBusy: another live process holds the lock; the message names the folder
+        and the holder's PID and host.
+      CheckpointError: the folder or the lock file cannot be created, or the filesystem
+        does not support locks.
+    """
+    root = Path(run_dir)
+    path = root / (LOCK_FILE if process_index == 0 else f"{LOCK_FILE}.process{process_index}")
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        raise CheckpointError(f"cannot create the lock file {path}: {e.strerror or e}") from e
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode(errors="replace").split()
+            who = (f"process {holder[0]}" + (f" on {holder[1]}" if len(holder) > 1 else "")
+                   if holder else "another process")
+            raise RunFolderBusy(f"run folder {root} is in use by {who} (it holds {path}); "
+                                f"wait for it to end, stop it, or choose another "
+                                f"--workdir") from None
+        except OSError as e:
+            raise CheckpointError(f"cannot lock {path}: {e.strerror or e} (a filesystem "
+                                  f"without file locks?)") from e
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode(), 0)
+        yield path
+    finally:
+        os.close(fd)
 
 
 def write_run_header(run_dir: str | os.PathLike, config: config_lib.Config) -> None:
@@ -153,11 +214,21 @@ def _clean_up_failed_save(mgr: ocp.CheckpointManager, step: int,
 
 def restore(mgr: ocp.CheckpointManager, likes: dict[str, Any], *, step: int | None = None
             ) -> tuple[dict[str, Any], dict[str, Any]] | None:
-    """Restores the named pytrees shaped like `likes`, and the meta dict; None if no checkpoint."""
+    """Restores the named pytrees shaped like `likes`, and the meta dict; None if no checkpoint.
+
+    Every array is restored whole onto this process's first local device, whatever the
+    devices and processes of the run that saved it (with several processes, orbax would
+    otherwise fall back to the saved device, which another process cannot address).
+    """
     step = mgr.latest_step() if step is None else step
     if step is None:
         return None
-    args = {name: ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct, like))
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def target(leaf):
+        return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device)
+
+    args = {name: ocp.args.StandardRestore(jax.tree.map(target, like))
             for name, like in likes.items()}
     try:
         out = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore(), **args))

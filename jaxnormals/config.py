@@ -159,6 +159,10 @@ class TrainConfig:
     init_from: tuple[str, ...] = ()
     # Write a checkpoint every this many epochs (the best one is kept too).
     checkpoint_every_epochs: int = 1
+    # Also save the "last" checkpoint mid-epoch once this many minutes have passed since
+    # the previous save (0 = off): at the exact step, so --resume continues exactly. For
+    # epochs of hours (the paper preset on a CPU) under schedulers that may kill the job.
+    checkpoint_every_minutes: float = 0.0
     # Log a metrics line every this many steps.
     log_every_steps: int = 20
 
@@ -230,6 +234,12 @@ def validate(config: Config) -> Config:
     if t.normal_loss not in NORMAL_LOSSES:
         raise ConfigError(f"train.normal_loss must be one of {NORMAL_LOSSES}, "
                           f"got {t.normal_loss!r}")
+    if t.checkpoint_every_epochs < 1:
+        raise ConfigError(f"train.checkpoint_every_epochs must be >= 1, got "
+                          f"{t.checkpoint_every_epochs}")
+    if not t.checkpoint_every_minutes >= 0:
+        raise ConfigError(f"train.checkpoint_every_minutes must be >= 0 (0 = off), got "
+                          f"{t.checkpoint_every_minutes}")
     if t.learning_rate <= 0:
         raise ConfigError(f"train.learning_rate must be > 0, got {t.learning_rate}")
     if not 0 <= config.inference.fast_variation <= 1 / 3:

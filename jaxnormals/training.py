@@ -6,7 +6,12 @@
 
 The step is one pure function, jitted once with the state donated; data parallelism is
 `jit` with shardings over a 1-D device mesh (batch split on the "data" axis, parameters
-replicated), so the same code runs on one CPU, on N devices and on a GPU.
+replicated), so the same code runs on one CPU, on N devices, on a GPU, and across processes
+started with `jax.distributed.initialize` (each process feeds the rows of its devices).
+
+The loop stops cleanly: SIGINT (Ctrl-C) and SIGTERM (how cluster schedulers stop jobs) are
+acted on at the next step boundary, where the "last" checkpoint is saved at the exact step
+and `Interrupted` is raised; `train.checkpoint_every_minutes` also saves it mid-epoch.
 """
 
 from __future__ import annotations
@@ -14,6 +19,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -24,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
@@ -39,6 +47,98 @@ from jaxnormals.sampling import PatchBatch, PatchSampler, TrainBatches, prefetch
 
 class TrainingDiverged(JaxNormalsError):
     """The loss became NaN or infinite; the last good checkpoint is intact."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Training stopped by SIGINT (Ctrl-C) or SIGTERM.
+
+    A KeyboardInterrupt, so code that handles Ctrl-C handles it too.
+
+    Attributes:
+      signum: the signal (signal.SIGINT or signal.SIGTERM).
+      step: the optimizer steps done, which the checkpoint saved in `checkpoint_dir`
+        holds; None when the run stopped without saving (before its first step, or at
+        once on a second signal).
+      checkpoint_dir: the folder of the run's "last" checkpoints.
+    """
+
+    def __init__(self, signum: int, step: int | None, checkpoint_dir: Path):
+        self.signum, self.step, self.checkpoint_dir = signum, step, checkpoint_dir
+        name = signal.Signals(signum).name
+        if step is None:
+            text = (f"stopped by {name} without saving; --resume continues from the newest "
+                    f"checkpoint in {checkpoint_dir}, if there is one")
+        else:
+            text = (f"stopped by {name} at step {step}: checkpoint saved in {checkpoint_dir}; "
+                    f"continue with --resume")
+        super().__init__(text)
+
+
+class StopSignals:
+    """A context that turns SIGINT and SIGTERM into `Interrupted`, restoring the previous
+    handlers on exit.
+
+    While `deferring` is False a signal raises Interrupted (nothing saved) at once. The
+    training loop sets it: a signal is then only recorded in `signum` and the loop acts on
+    it at the next step boundary, where the state, the data position and the checkpoint
+    agree (an exception raised between a step and its bookkeeping would save a state that
+    resumes one batch off). A second signal while one is pending raises at once and sets
+    `forced` (press Ctrl-C twice to stop without waiting for the save). Off the main
+    thread, where Python cannot install handlers, it does nothing.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, checkpoint_dir: Path):
+        self.checkpoint_dir = checkpoint_dir
+        self.signum: int | None = None
+        self.deferring = False
+        self.forced = False
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame) -> None:
+        if self.deferring and self.signum is None:
+            self.signum = signum
+            return
+        self.signum, self.forced = signum, True
+        raise Interrupted(signum, None, self.checkpoint_dir)
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous = {}
+
+
+def checkpoint_due(now_s: float, saved_s: float, every_minutes: float) -> bool:
+    """Whether a time-based checkpoint is due (`train.checkpoint_every_minutes`).
+
+    Args:
+      now_s: the time now, seconds of a monotonic clock.
+      saved_s: when the last checkpoint was saved (or the run started), same clock.
+      every_minutes: the interval in minutes; 0 = never.
+    """
+    return every_minutes > 0 and now_s - saved_s >= 60.0 * every_minutes
+
+
+def agree_across_processes(values: Sequence[float]) -> np.ndarray:
+    """The element-wise maximum of `values` over every process (one small all-gather);
+    `values` themselves when there is one process. Lets every process of a run take the
+    same decision (stop, save) at the same step.
+
+    Args:
+      values: (V,) numbers, exactly representable in float32 (flags, signal numbers).
+    Returns:
+      (V,) float32.
+    """
+    values = np.asarray(values, np.float32)
+    if jax.process_count() == 1:
+        return values
+    return np.asarray(multihost_utils.process_allgather(values)).max(axis=0)
 
 
 @struct.dataclass
@@ -230,6 +330,9 @@ def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) 
 
 
 def _log(path: Path, record: dict[str, Any]) -> None:
+    """Appends one JSON line to the metrics log (process 0's job in a multi-process run)."""
+    if jax.process_index() != 0:
+        return
     with open(path, "a") as f:
         f.write(json.dumps(record) + "\n")
 
@@ -239,11 +342,33 @@ def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bo
     """Trains `config` into the run folder `workdir`; returns a summary dict.
 
     Validates the config and the data before anything compiles. Each epoch ends with the
-    validation RMSE, a "last" checkpoint and, when it improved, a "best" one. `resume`
-    continues from the last checkpoint exactly (step, optimizer state, data order).
-    Ctrl-C saves a checkpoint first. A non-finite loss stops with TrainingDiverged.
+    validation RMSE, a "last" checkpoint and, when it improved, a "best" one;
+    `train.checkpoint_every_minutes` saves "last" between them too. `resume` continues
+    from the last checkpoint exactly (step, optimizer state, data order). SIGINT (Ctrl-C)
+    or SIGTERM stops at the next step boundary with a checkpoint saved and raises
+    `Interrupted`. A non-finite loss stops with TrainingDiverged.
+
+    With several processes (`jax.distributed.initialize` first), every process runs this
+    with the same config and `workdir` (a folder they all see); each builds the same
+    global batches and feeds its devices' rows, process 0 writes the header and the log,
+    and stops and time-based saves are agreed on at every step.
+
+    Raises:
+      RunFolderBusy: another live process trains in `workdir` (its lock, see
+        `checkpoints.run_lock`).
+      ConfigError, InputError, CheckpointError: bad config, data or run folder, before
+        anything compiles.
     """
     config = validate(config)
+    last_dir = checkpoints.run_paths(workdir)["last"]
+    with checkpoints.run_lock(workdir, process_index=jax.process_index()), \
+            StopSignals(last_dir) as stop:
+        return _train(config, workdir, resume=resume, progress=progress, stop=stop)
+
+
+def _train(config: Config, workdir: str | os.PathLike, *, resume: bool, progress: bool,
+           stop: StopSignals) -> dict[str, Any]:
+    """The body of `train_and_evaluate`, holding the run folder's lock."""
     t, d = config.train, config.data
     paths = checkpoints.run_paths(workdir)
     data_dir = resolve_data_dir(config)
@@ -277,7 +402,8 @@ def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bo
     if t.init_from and not has_checkpoint:
         variables = _init_from_runs(config, t.init_from, state.variables)
         state = create_train_state(config, rng, total_steps=total_steps, variables=variables)
-    checkpoints.write_run_header(workdir, config)
+    if jax.process_index() == 0:
+        checkpoints.write_run_header(workdir, config)
     last_mgr = checkpoints.manager(paths["last"], max_to_keep=2)
     best_mgr = checkpoints.manager(paths["best"], max_to_keep=1)
     meta = {"epoch": 0, "next_batch": 0, "best_val_rmse": None, "val_history": []}
@@ -297,19 +423,38 @@ def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bo
     step_fn = make_train_step(config, total_steps=total_steps, mesh=mesh)
     in_sharding = batch_sharding(mesh)
 
+    # The newest "last" checkpoint, and when this process saved or restored it.
+    last_saved = {"step": int(state.step) if has_checkpoint else -1, "time": time.monotonic()}
+
     def save(mgr, state, meta):
         host = jax.device_get(state)
         checkpoints.save(mgr, int(host.step),
                          {"variables": host.variables, "opt_state": host.opt_state},
                          dict(meta, step=int(host.step)))
+        if mgr is last_mgr:
+            last_saved.update(step=int(host.step), time=time.monotonic())
+
+    def stop_or_save(state, meta, step):
+        """At a step boundary: raise Interrupted on a pending signal (the except clause
+        below saves), or save "last" when train.checkpoint_every_minutes have passed."""
+        due = step != last_saved["step"] and checkpoint_due(
+            time.monotonic(), last_saved["time"], t.checkpoint_every_minutes)
+        signum, due = agree_across_processes([stop.signum or 0, due])
+        if signum:
+            stop.signum = int(signum)
+            raise KeyboardInterrupt
+        if due:
+            save(last_mgr, state, meta)
 
     start_time = time.time()
     step = int(state.step)
-    bar = tqdm(total=total_steps, initial=step, unit="step", disable=not progress,
-               dynamic_ncols=True, desc=config.name)
+    bar = tqdm(total=total_steps, initial=step, unit="step",
+               disable=not progress or jax.process_index() != 0, dynamic_ncols=True,
+               desc=config.name)
     pending: list[dict[str, Any]] = []
     interval_start, interval_steps = time.time(), 0
     epoch = meta["epoch"]
+    stop.deferring = True
     try:
         while epoch < t.epochs and step < total_steps:
             batches = TrainBatches(samplers, patches_per_shape=d.patches_per_shape,
@@ -340,6 +485,7 @@ def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bo
                     bar.update(1)
                     if step >= total_steps:
                         break
+                    stop_or_save(state, meta, step)
             epoch_done = meta["next_batch"] >= batches.num_batches
             if epoch_done:
                 epoch += 1
@@ -352,10 +498,17 @@ def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bo
                 if meta["val_history"]:
                     val = meta["val_history"][-1]["val_rmse"]
                     bar.write(f"epoch {epoch} (step {step}): validation RMSE {val:.2f} deg")
+                if not finished:
+                    stop_or_save(state, meta, step)  # a signal during validation or a save
     except KeyboardInterrupt:
-        bar.write(f"interrupted at step {step}: saving a checkpoint to {paths['last']}")
-        save(last_mgr, state, meta)
-        raise
+        if stop.forced:  # a second signal: no waiting; the previous checkpoint stays
+            raise
+        signum = stop.signum or signal.SIGINT  # or a KeyboardInterrupt from elsewhere
+        if last_saved["step"] != step:
+            bar.write(f"{signal.Signals(signum).name} at step {step}: saving a checkpoint "
+                      f"to {paths['last']}")
+            save(last_mgr, state, meta)
+        raise Interrupted(signum, step, paths["last"]) from None
     finally:
         bar.close()
     history = meta["val_history"]
@@ -375,13 +528,25 @@ def _flush(pending, step, epoch, interval_start, interval_steps, batch_size) -> 
     return record
 
 
+def _from_process_0(value: float) -> float:
+    """Process 0's `value` on every process (bit-exact; itself with one process): a
+    decision taken on it, such as saving the best checkpoint, is then the same everywhere
+    even if the processes' own computations differ in the last bit."""
+    if jax.process_count() == 1:
+        return value
+    bits = np.array([value], np.float64).view(np.int32)  # float64 travels as two int32
+    return float(np.asarray(multihost_utils.broadcast_one_to_all(bits), np.int32)
+                 .view(np.float64)[0])
+
+
 def _end_of_epoch(config, state, val_clouds, meta, epoch, step, best_mgr, save, paths,
                   start_time) -> dict[str, Any]:
     """Validation RMSE, the best checkpoint, and an epoch line in the metrics log."""
     if not val_clouds:
         return meta
     model = Model(config, jax.device_get(state.variables))
-    val = validation_rmse(model, val_clouds, points_per_cloud=config.data.val_points_per_cloud)
+    val = _from_process_0(
+        validation_rmse(model, val_clouds, points_per_cloud=config.data.val_points_per_cloud))
     history = [*meta["val_history"], {"epochs_completed": epoch, "step": step, "val_rmse": val}]
     best = meta["best_val_rmse"]
     meta = dict(meta, val_history=history)

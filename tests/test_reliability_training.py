@@ -214,6 +214,82 @@ def test_sigkill_and_resume_campaign_20_cycles(small_data, reference_run, subpro
     assert counts["kills"] >= 15 and counts["kills_during_save"] >= 5
 
 
+# --- SIGTERM and the run-folder lock, in real train.py processes ---------------------
+
+
+def wait_for_first_log_line(proc: subprocess.Popen, workdir: Path, timeout_s: float = 600):
+    """Waits until `proc` has logged a step (it is inside the training loop)."""
+    start = time.monotonic()
+    while not metric_records(workdir)[0]:
+        assert proc.poll() is None, proc.stderr.read()[-3000:]
+        assert time.monotonic() - start < timeout_s, "no step logged in time"
+        time.sleep(0.01)
+
+
+def test_sigterm_mid_epoch_saves_the_steps_done_and_resume_continues(small_data,
+                                                                     subprocess_env, tmp_path):
+    """SIGTERM, as a cluster scheduler sends it, mid-epoch: exit 143 with a message naming
+    the step and --resume, a checkpoint holding exactly the steps done, and a resumed run
+    that ends with the parameters of an uninterrupted one."""
+    sets = ["--set", "data.patches_per_shape=256", "--set", "train.epochs=1"]  # 64 steps
+    workdir = tmp_path / "run"
+    proc = subprocess.Popen(train_command(small_data, workdir, resume=False) + sets,
+                            env=subprocess_env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for_first_log_line(proc, workdir)
+        proc.send_signal(signal.SIGTERM)
+        rc, stderr = proc.wait(timeout=300), proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert rc == 128 + signal.SIGTERM, stderr[-3000:]
+    steps = complete_steps(workdir)
+    assert len(steps) == 1 and LOG_EVERY <= steps[0] < 64, steps
+    assert (f"stopped by SIGTERM at step {steps[0]}: checkpoint saved in "
+            f"{workdir / 'checkpoints' / 'last'}; continue with --resume") in stderr
+    mgr = checkpoints.manager(workdir / "checkpoints" / "last", max_to_keep=2)
+    assert checkpoints.restore(mgr, {})[1]["next_batch"] == steps[0]
+    proc = subprocess.run(train_command(small_data, workdir, resume=True) + sets,
+                          env=subprocess_env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(proc.stdout.splitlines()[-1])["steps"] == 64
+    config = config_lib.override(config_lib.load_preset(ROOT / "configs" / "tiny.py"),
+                                 [f"data.data_dir={small_data}", *TRAIN_SETS,
+                                  *sets[1::2]])
+    training.train_and_evaluate(config, tmp_path / "reference", progress=False)
+    chex.assert_trees_all_close(load_model(workdir, which="last").variables,
+                                load_model(tmp_path / "reference", which="last").variables,
+                                atol=1e-6)
+
+
+def test_a_second_train_py_on_a_run_folder_is_refused_and_a_killed_one_frees_it(
+        small_data, subprocess_env, tmp_path):
+    workdir, long = tmp_path / "run", ["--set", "train.epochs=1000"]
+    first = subprocess.Popen(train_command(small_data, workdir, resume=False) + long,
+                             env=subprocess_env, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for_first_log_line(first, workdir)
+        second = subprocess.run(train_command(small_data, workdir, resume=True) + long,
+                                env=subprocess_env, capture_output=True, text=True,
+                                timeout=300)
+        assert first.poll() is None  # undisturbed
+    finally:
+        first.kill()  # SIGKILL: no chance to release anything itself
+        first.wait()
+        first.stderr.close()
+    assert second.returncode == 2, second.stderr[-3000:]
+    assert (f"error: run folder {workdir} is in use by process {first.pid} on "
+            in second.stderr), second.stderr[-3000:]
+    done = max([0, *complete_steps(workdir)])
+    third = subprocess.run(train_command(small_data, workdir, resume=True) + long
+                           + ["--set", f"train.max_steps={done + 2}"],
+                           env=subprocess_env, capture_output=True, text=True, timeout=900)
+    assert third.returncode == 0, third.stderr[-3000:]
+    assert complete_steps(workdir)[-1] == done + 2
+
+
 # --- a run folder whose only checkpoint was cut short --------------------------------
 
 

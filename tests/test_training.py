@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -14,8 +15,8 @@ import numpy as np
 import pytest
 
 import train as train_cli
+from jaxnormals import checkpoints, training
 from jaxnormals import config as config_lib
-from jaxnormals import training
 from jaxnormals.datasets.builtin import generate_builtin
 from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.inference import load_model
@@ -273,3 +274,103 @@ print(json.dumps({'devices': len(jax.devices()), 'losses': out}))
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result["devices"] == 2
     np.testing.assert_allclose(result["losses"]["1"], result["losses"]["2"], rtol=1e-5)
+
+
+def _saved_steps(run_dir) -> list[int]:
+    return checkpoints.complete_steps(Path(run_dir) / "checkpoints" / "last")
+
+
+# 12 steps of the tiny preset without validation, which the tests below stop and resume.
+SHORT = {"train.max_steps": 12, "data.val_list": ""}
+
+
+@pytest.fixture(scope="module")
+def short_run(tiny_data, tmp_path_factory):
+    """An uninterrupted SHORT run: the target of the interrupted-and-resumed ones."""
+    run = tmp_path_factory.mktemp("short") / "run"
+    training.train_and_evaluate(tiny_config(tiny_data, **SHORT), run, progress=False)
+    assert _saved_steps(run) == [12]  # no time-based checkpoints by default: the final one
+    return run
+
+
+def test_sigterm_stops_at_a_step_boundary_with_a_checkpoint(tiny_data, short_run, tmp_path,
+                                                             monkeypatch):
+    """SIGTERM (sent here to this very process, from the data thread) takes Ctrl-C's path:
+    the loop saves at the step reached, raises Interrupted, restores the handler, and
+    --resume ends where the uninterrupted run does."""
+    cfg = tiny_config(tiny_data, **SHORT)
+    real, count = training.device_batch, {"n": 0}
+
+    def terminate(batch):
+        count["n"] += 1
+        if count["n"] == 5:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(batch)
+
+    monkeypatch.setattr(training, "device_batch", terminate)
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(training.Interrupted, match="stopped by SIGTERM at step") as info:
+        training.train_and_evaluate(cfg, tmp_path / "run", progress=False)
+    assert signal.getsignal(signal.SIGTERM) is before
+    step = info.value.step
+    assert info.value.signum == signal.SIGTERM and 1 <= step < 12  # mid-epoch (64 steps)
+    assert _saved_steps(tmp_path / "run") == [step]
+    monkeypatch.setattr(training, "device_batch", real)
+    summary = training.train_and_evaluate(cfg, tmp_path / "run", resume=True, progress=False)
+    assert summary["steps"] == 12
+    chex.assert_trees_all_close(load_model(tmp_path / "run", which="last").variables,
+                                load_model(short_run, which="last").variables, atol=1e-6)
+
+
+def test_time_based_checkpoints_save_mid_epoch_and_resume_exactly(tiny_data, short_run,
+                                                                   tmp_path, monkeypatch):
+    """With train.checkpoint_every_minutes the "last" checkpoint follows the run mid-epoch:
+    after a crash (no save on the way out) the run resumes from the step before it and
+    ends with the uninterrupted run's parameters."""
+    every = tiny_config(tiny_data, **SHORT, **{"train.checkpoint_every_minutes": 1e-9})
+    real, count = training.device_batch, {"n": 0}
+
+    def crash(batch):
+        count["n"] += 1
+        if count["n"] == 8:
+            raise RuntimeError("the machine went away")
+        return real(batch)
+
+    monkeypatch.setattr(training, "device_batch", crash)
+    with pytest.raises(RuntimeError, match="went away"):
+        training.train_and_evaluate(every, tmp_path / "run", progress=False)
+    assert _saved_steps(tmp_path / "run") == [6, 7]  # one per step; the newest two kept
+    mgr = checkpoints.manager(tmp_path / "run/checkpoints/last", max_to_keep=2)
+    assert checkpoints.restore(mgr, {})[1] == {"epoch": 0, "next_batch": 7, "step": 7,
+                                               "best_val_rmse": None, "val_history": []}
+    monkeypatch.setattr(training, "device_batch", real)
+    training.train_and_evaluate(every, tmp_path / "run", resume=True, progress=False)
+    chex.assert_trees_all_close(load_model(tmp_path / "run", which="last").variables,
+                                load_model(short_run, which="last").variables, atol=1e-6)
+
+
+def test_checkpoint_interval_follows_the_clock():
+    assert not training.checkpoint_due(100.0, 0.0, 0)  # 0 = off
+    assert not training.checkpoint_due(100.0 + 299.9, 100.0, 5)
+    assert training.checkpoint_due(100.0 + 300.0, 100.0, 5)
+    assert training.checkpoint_due(1.0, 0.0, 1 / 60)
+
+
+def test_a_run_folder_in_use_is_refused(tiny_data, tmp_path):
+    cfg = tiny_config(tiny_data, **{"train.max_steps": 2, "data.val_list": ""})
+    with checkpoints.run_lock(tmp_path / "run"):
+        with pytest.raises(checkpoints.RunFolderBusy,
+                           match=rf"run folder {tmp_path / 'run'} is in use by process "
+                                 rf"{os.getpid()} on "):
+            training.train_and_evaluate(cfg, tmp_path / "run", progress=False)
+        # The processes of one multi-process run hold locks of their own.
+        with checkpoints.run_lock(tmp_path / "run", process_index=1):
+            pass
+    assert training.train_and_evaluate(cfg, tmp_path / "run", progress=False)["steps"] == 2
+    with checkpoints.run_lock(tmp_path / "run"):  # released when the run ended
+        pass
+
+
+def test_checkpoint_interval_is_validated(tiny_data):
+    with pytest.raises(ConfigError, match="checkpoint_every_minutes must be >= 0"):
+        training.validate(tiny_config(tiny_data, **{"train.checkpoint_every_minutes": -1}))
