@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -113,9 +114,12 @@ def main(argv=None) -> int:
     except JaxNormalsError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted: checkpoint saved; continue with --resume", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as stop:
+        # SIGTERM (a scheduler) exits 143, Ctrl-C 130, as shells report them.
+        signum = getattr(stop, "signum", signal.SIGINT)
+        print(str(stop) if hasattr(stop, "signum")
+              else "interrupted: checkpoint saved; continue with --resume", file=sys.stderr)
+        return 128 + int(signum)
     summary.pop("final_state")
     print(json.dumps(summary))
     return 0
