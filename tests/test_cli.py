@@ -317,7 +317,9 @@ def test_explicit_columns(tmp_path, model_dir, cloud):
 
 
 def test_ckpt_default_names_the_shipped_weights(tmp_path, model_dir, cloud, monkeypatch):
-    monkeypatch.setattr(predict, "default_model_path", lambda: Path(model_dir))
+    from jaxnormals.inference import models
+
+    monkeypatch.setattr(models, "default_model_path", lambda: Path(model_dir))
     np.savetxt(tmp_path / "c.xyz", cloud)
     assert _run(tmp_path / "c.xyz", "-o", tmp_path / "o.xyz", "--ckpt", "default",
                 "--scales", "0.05") == 0
@@ -353,9 +355,11 @@ def test_many_files_and_a_folder_load_the_model_once(tmp_path, model_dir, cloud,
     np.save(tmp_path / "folder" / "b.npy", cloud[::2])
     (tmp_path / "folder" / "notes.md").write_text("not a cloud")
     _coloured_mesh_ply(tmp_path / "c.ply", cloud.astype(np.float64))
+    from jaxnormals.inference import models
+
     loads = []
-    real = predict.load_model
-    monkeypatch.setattr(predict, "load_model", lambda *a, **k: loads.append(a) or real(*a, **k))
+    real = models.load_model
+    monkeypatch.setattr(models, "load_model", lambda *a, **k: loads.append(a) or real(*a, **k))
     code = cli.main(["predict", str(tmp_path / "c.ply"), str(tmp_path / "folder"), "-o",
                      str(tmp_path / "out"), "--ckpt", model_dir, "--no-progress"])
     assert code == 0 and len(loads) == 1
