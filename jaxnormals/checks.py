@@ -7,6 +7,7 @@ put in front of the message.
 
 from __future__ import annotations
 
+import math
 import os
 from typing import Any
 
@@ -14,7 +15,7 @@ import numpy as np
 
 from jaxnormals.errors import InputError
 
-__all__ = ["check_cloud", "check_indices", "check_int"]
+__all__ = ["check_cloud", "check_indices", "check_int", "check_patch_overrides"]
 
 Name = str | os.PathLike | None
 
@@ -24,6 +25,28 @@ def check_int(value: Any, what: str, least: int, *, name: Name = None) -> int:
     if isinstance(value, bool) or int(value) != value or value < least:
         raise InputError(f"{what} must be an integer >= {least}, got {value}", path=name)
     return int(value)
+
+
+def check_patch_overrides(*, radius: Any = None, neighbours: Any = None,
+                          fast_variation: Any = None, name: Name = None) -> None:
+    """Checks the user's overrides of a model's patches and fast path (None: not given).
+
+    Args:
+      radius: an absolute patch radius, a finite number > 0 (the cloud's units).
+      neighbours: a neighbour count, an integer >= 3 (a plane needs 3 points).
+      fast_variation: the fast path's surface-variation threshold, in [0, 1/3].
+      name: the file or cloud name, for messages.
+    Raises:
+      InputError: the first value out of its range, named.
+    """
+    if radius is not None and (isinstance(radius, bool) or not isinstance(radius, int | float)
+                               or not 0 < radius < math.inf):
+        raise InputError(f"radius must be a finite number > 0, got {radius}", path=name)
+    if neighbours is not None:
+        check_int(neighbours, "neighbours", 3, name=name)
+    if fast_variation is not None and not 0 <= fast_variation <= 1 / 3:
+        raise InputError(f"fast_variation must be in [0, 1/3], got {fast_variation}",
+                         path=name)
 
 
 def check_cloud(points: Any, normals: Any = None, *, name: Name = None, extent: bool = True,

@@ -20,6 +20,8 @@ over each connected piece of a surface:
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
@@ -28,10 +30,34 @@ from scipy.spatial import cKDTree
 from jaxnormals.checks import check_cloud
 from jaxnormals.errors import InputError
 
-__all__ = ["orient_mst", "orient_towards"]
+__all__ = ["check_orientation_args", "orient_mst", "orient_towards"]
 
 # Added to every MST edge weight: csgraph treats explicit zeros as missing edges.
 _WEIGHT_FLOOR = 1e-9
+
+
+def check_orientation_args(*, viewpoint: Any = None, k: Any = 10) -> np.ndarray | None:
+    """Checks the orientation's arguments (also before any prediction, by `predict`).
+
+    Args:
+      viewpoint: (3,) finite numbers, or None.
+      k: the MST graph's neighbour count, a positive integer.
+    Returns:
+      the viewpoint as (3,) float64, or None.
+    Raises:
+      InputError: a bad `k` or `viewpoint`.
+    """
+    if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
+        raise InputError(f"k must be a positive integer, got {k!r}")
+    if viewpoint is None:
+        return None
+    try:
+        view = np.asarray(viewpoint, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        view = np.zeros(0)
+    if view.shape != (3,) or not np.isfinite(view).all():
+        raise InputError(f"viewpoint must be 3 finite numbers x, y, z, got {viewpoint!r}")
+    return view
 
 
 def _check(points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -51,9 +77,7 @@ def orient_towards(points: np.ndarray, normals: np.ndarray,
       (N, 3) float32 normals, each equal to ``n`` or ``-n``.
     """
     pts, nrm = _check(points, normals)
-    view = np.asarray(viewpoint, dtype=np.float64).reshape(-1)
-    if view.shape != (3,) or not np.isfinite(view).all():
-        raise InputError(f"viewpoint must be 3 finite numbers, got {viewpoint!r}")
+    view = check_orientation_args(viewpoint=viewpoint)
     facing = np.einsum("nc,nc->n", nrm, view[None, :] - pts)
     return np.where((facing < 0)[:, None], -nrm, nrm).astype(np.float32)
 
@@ -99,8 +123,7 @@ def orient_mst(points: np.ndarray, normals: np.ndarray, *, k: int = 10) -> np.nd
     """
     pts, nrm = _check(points, normals)
     n = pts.shape[0]
-    if int(k) != k or k < 1:
-        raise InputError(f"k must be a positive integer, got {k}")
+    check_orientation_args(k=k)
     if n < 2:
         return nrm.copy()
     kk = min(int(k) + 1, n)  # +1: a point is its own nearest neighbour

@@ -12,7 +12,6 @@ the files and orients the result.
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from jaxnormals import io, orientation
+from jaxnormals.checks import check_patch_overrides
 from jaxnormals.errors import InputError
 from jaxnormals.inference import (
     BLOCK,
@@ -36,6 +36,7 @@ from jaxnormals.inference import (
     predict_normals,
     resolve_model,
 )
+from jaxnormals.orientation import check_orientation_args
 
 __all__ = [
     "BLOCK",
@@ -125,20 +126,6 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, *, orient: bool = Fa
     return np.asarray(normals, dtype=np.float32)
 
 
-def check_orientation_args(*, viewpoint: Sequence[float] | None = None, k: int = 10) -> None:
-    """Raises InputError unless `k` is a positive integer and `viewpoint` (if given) three
-    finite numbers: checked before any prediction, not after it."""
-    if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
-        raise InputError(f"k must be a positive integer, got {k!r}")
-    if viewpoint is not None:
-        try:
-            view = np.asarray(viewpoint, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError):
-            view = np.zeros(0)
-        if view.shape != (3,) or not np.isfinite(view).all():
-            raise InputError(f"viewpoint must be 3 finite numbers x, y, z, got {viewpoint!r}")
-
-
 def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, *,
                   model: Model | str | os.PathLike | None = None,
                   scales: Sequence[float] | None = None, columns: Sequence[str] | None = None,
@@ -178,7 +165,7 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
     """
     jobs = io.plan_outputs(inputs, output)
     check_orientation_args(viewpoint=viewpoint, k=k)
-    _check_patch_args(radius=radius, neighbours=neighbours, fast_variation=fast_variation)
+    check_patch_overrides(radius=radius, neighbours=neighbours, fast_variation=fast_variation)
     if columns is not None:
         columns = io.check_column_names(columns, source="--columns")
         other = next((src for src, _ in jobs
@@ -209,19 +196,6 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
             report(summary)
         summaries.append(summary)
     return summaries
-
-
-def _check_patch_args(*, radius: float | None, neighbours: int | None,
-                      fast_variation: float | None) -> None:
-    """Raises InputError for a bad neighbourhood override or fast-path threshold, before
-    any work (`predict_normals` checks them again, per cloud)."""
-    if radius is not None and not (isinstance(radius, int | float) and 0 < radius < math.inf):
-        raise InputError(f"radius must be a finite number > 0, got {radius}")
-    if neighbours is not None and (isinstance(neighbours, bool) or int(neighbours) != neighbours
-                                   or neighbours < 1):
-        raise InputError(f"neighbours must be a positive integer, got {neighbours}")
-    if fast_variation is not None and not 0 <= fast_variation <= 1 / 3:
-        raise InputError(f"fast_variation must be in [0, 1/3], got {fast_variation}")
 
 
 def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, *,

@@ -63,3 +63,36 @@ def test_indices_and_integers():
     for bad in (0, 1.5, True):
         with pytest.raises(InputError, match="k must be an integer >= 1"):
             check_int(bad, "k", 1)
+
+
+def test_patch_overrides_and_orientation_arguments_have_one_rule_each():
+    from jaxnormals.checks import check_patch_overrides
+    from jaxnormals.orientation import check_orientation_args
+
+    check_patch_overrides()
+    check_patch_overrides(radius=0.5, neighbours=np.int64(3), fast_variation=1 / 3)
+    for kwargs, match in [({"radius": 0.0}, "radius must be a finite number > 0"),
+                          ({"radius": float("inf")}, "radius must be a finite number > 0"),
+                          ({"neighbours": 2}, "neighbours must be an integer >= 3"),
+                          ({"fast_variation": 0.5}, r"fast_variation must be in \[0, 1/3\]")]:
+        with pytest.raises(InputError, match=match):
+            check_patch_overrides(**kwargs)
+        # The sampler and the library refuse the same values with the same message.
+        if "fast_variation" not in kwargs:
+            from tests.conftest import unit_sphere
+
+            with pytest.raises(InputError, match=match):
+                PatchSampler.for_model(_tiny_config(), unit_sphere(50), **kwargs)
+    np.testing.assert_array_equal(check_orientation_args(viewpoint=(0, 0, 1)), [0, 0, 1])
+    for kwargs in ({"k": 0}, {"k": 2.5}, {"viewpoint": (1, 2)}):
+        with pytest.raises(InputError, match="k must be a positive integer|viewpoint must be"):
+            check_orientation_args(**kwargs)
+    with pytest.raises(InputError, match="viewpoint must be 3 finite numbers"):
+        orientation.orient_towards(np.eye(3), np.eye(3), (0, np.nan, 1))
+
+
+def _tiny_config():
+    from jaxnormals.config import Config
+    from tests.conftest import tiny_model_config
+
+    return Config(model=tiny_model_config())

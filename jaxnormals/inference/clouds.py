@@ -13,8 +13,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from jaxnormals import baselines
-from jaxnormals.checks import check_cloud, check_indices, check_int
-from jaxnormals.errors import InputError
+from jaxnormals.checks import check_cloud, check_indices, check_int, check_patch_overrides
 from jaxnormals.inference.models import Model
 from jaxnormals.inference.prediction import BLOCK, DEFAULT_BATCH_SIZE, predict
 from jaxnormals.sampling import PatchSampler
@@ -103,8 +102,10 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     check_cloud(points, name=name, plane=True)
     check_int(batch_size, "batch_size", 1, name=name)
     check_int(seed, "seed", 0, name=name)
-    if radius is not None and not (isinstance(radius, int | float) and 0 < radius < math.inf):
-        raise InputError(f"radius must be a finite number > 0, got {radius}", path=name)
+    inference = model.config.inference
+    threshold = inference.fast_variation if fast_variation is None else float(fast_variation)
+    check_patch_overrides(radius=radius, neighbours=neighbours, fast_variation=threshold,
+                          name=name)
     sampler = model.sampler(points, radius=radius, neighbours=neighbours, name=name)
     if summary is not None:
         summary.update(neighbourhood_summary(sampler))
@@ -116,10 +117,6 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     chunk = max(BLOCK, math.ceil(chunk / BLOCK) * BLOCK)
     label = None if name is None else os.fspath(name)
     out = np.empty((query.size, 3), dtype=np.float32)
-    inference = model.config.inference
-    threshold = inference.fast_variation if fast_variation is None else float(fast_variation)
-    if not 0 <= threshold <= 1 / 3:
-        raise InputError(f"fast_variation must be in [0, 1/3], got {threshold}", path=name)
     bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=label or "predict",
                smoothing=0.05)
     positions = np.arange(query.size)

@@ -11,7 +11,7 @@ import numpy as np
 from flax import struct
 from scipy.spatial import cKDTree
 
-from jaxnormals.checks import check_cloud, check_indices, check_int
+from jaxnormals.checks import check_cloud, check_indices, check_int, check_patch_overrides
 from jaxnormals.config import NEIGHBOURHOODS, default_theta
 from jaxnormals.errors import InputError
 from jaxnormals.sampling.grid import CellGrid
@@ -188,14 +188,14 @@ class PatchSampler:
         if radius is not None and neighbours is not None:
             raise InputError("give a radius or a neighbour count, not both",
                              path=kwargs.get("name"))
+        check_patch_overrides(radius=radius, neighbours=neighbours, name=kwargs.get("name"))
         ratios = np.asarray(mc.scales, dtype=np.float64) / mc.scales[0]
         if radius is not None:
             return cls(points, normals, radii=float(radius) * ratios, **kwargs)
         if neighbours is not None or mc.neighbourhood == "knn":
             counts = np.asarray(knn_neighbour_counts(mc), dtype=np.float64)
             if neighbours is not None:
-                neighbours = check_int(neighbours, "neighbours", 3, name=kwargs.get("name"))
-                counts = neighbours * counts / counts[0]
+                counts = int(neighbours) * counts / counts[0]
             return cls(points, normals, neighbourhood="knn",
                        neighbours=tuple(max(1, round(c)) for c in counts), **kwargs)
         return cls(points, normals, **kwargs)
