@@ -7,7 +7,7 @@ import json
 
 import jax
 
-from jaxnormals import nets
+from jaxnormals import nets, netsize
 from jaxnormals.config import ModelConfig, load_preset
 
 CONFIGS = {
@@ -20,9 +20,9 @@ CONFIGS = {
 if __name__ == "__main__":
     for name, config in CONFIGS.items():
         variables = nets.init(jax.random.key(0), config)
-        params = nets.count_params(variables["params"])
-        assert params == nets.expected_param_count(config)
-        flops = nets.forward_flops_per_patch(config, batch_size=16, variables=variables)
+        params = netsize.count_params(variables["params"])
+        assert params == netsize.expected_param_count(config)
+        flops = netsize.forward_flops_per_patch(config, batch_size=16, variables=variables)
         print(json.dumps({"figure": "model_size", "config": name, "params": params,
                           "flops_per_patch": flops,
                           "unit": "FLOP (inference forward, all outputs)"}))

@@ -57,7 +57,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sampler import machine, noisy_sphere  # noqa: E402  (bench/sampler.py)
 from sampler import patches_per_s as sampler_rate  # noqa: E402
 
-from jaxnormals import nets  # noqa: E402
+from jaxnormals import nets, netsize  # noqa: E402
 from jaxnormals.config import Config, ModelConfig, TrainConfig, load_preset  # noqa: E402
 from jaxnormals.inference import predict, random_model  # noqa: E402
 from jaxnormals.sampling import PatchBatch, PatchSampler, TrainBatches, prefetch  # noqa: E402
@@ -308,7 +308,7 @@ def main(argv: list[str] | None = None) -> None:
             best = max(rates, key=lambda b: rates[b][0])
             rate, fwd_flops = rates[best]
             emit("flops_per_patch", name, fwd_flops, "FLOP", None, mode="inference forward",
-                 params=nets.count_params(variables["params"]))
+                 params=netsize.count_params(variables["params"]))
             ref = {"paper-multi": PCPNET["infer_multi"],
                    "pcpnet-equivalent": PCPNET["infer_single"]}.get(name)
             emit("infer_patches_per_s", name, rate, "patches/s", fwd_flops * rate / 1e9 / peak,

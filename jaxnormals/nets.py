@@ -340,13 +340,19 @@ class NormalEstimator(nn.Module):
             scale_logits = ScaleGate(c, name="gate")(gate_in, train)
         else:
             scale_logits = jnp.zeros((batch, 1), jnp.float32)
-        weights = jax.nn.softmax(scale_logits, axis=-1)
-        selected = jnp.argmax(weights, axis=-1).astype(jnp.int32)
-        normal = jnp.take_along_axis(out["normal"], selected[:, None, None], axis=1)[:, 0]
-        extras = {"scale_normals": out["normal"], "point_logits": out["point_logits"],
-                  "scale_weights": weights, "scale_logits": scale_logits,
-                  "selected_scale": selected, "rotations": out["rotation"]}
-        return normal, extras
+        return _select_scale(out, scale_logits)
+
+
+def _select_scale(out: dict[str, jnp.ndarray], scale_logits: jnp.ndarray):
+    """The model's output from the subnetworks' stacked outputs (B, S, ...) and the gate's
+    (B, S) logits: the normal of the highest-weight scale, and the extras."""
+    weights = jax.nn.softmax(scale_logits, axis=-1)
+    selected = jnp.argmax(weights, axis=-1).astype(jnp.int32)
+    normal = jnp.take_along_axis(out["normal"], selected[:, None, None], axis=1)[:, 0]
+    extras = {"scale_normals": out["normal"], "point_logits": out["point_logits"],
+              "scale_weights": weights, "scale_logits": scale_logits,
+              "selected_scale": selected, "rotations": out["rotation"]}
+    return normal, extras
 
 
 def build(config: ModelConfig) -> NormalEstimator:
@@ -374,7 +380,8 @@ def init(rng: jax.Array, config: ModelConfig) -> Variables:
 
 
 def apply(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
-          train: bool = False, chunk_size: int | None = None):
+          train: bool = False, chunk_size: int | None = None,
+          distinct_points: Sequence[int] | None = None):
     """Runs the model: (B, S, K, 3) patches -> ((B, 3) unit normals, extras dict).
 
     Pure and jit/vmap-compatible. In train mode BatchNorm uses batch statistics and the
@@ -383,9 +390,21 @@ def apply(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
     `chunk_size` (inference only): run the batch `chunk_size` patches at a time inside one
     `lax.map`, the same function with cache-sized activations (faster for wide networks on
     a CPU: `inference.INFERENCE_CHUNK`).
+
+    `distinct_points` (inference only): per scale, a count D_s dividing K such that every
+    patch of scale s is its first D_s points repeated K / D_s times (the knn rule with
+    K_s < K, `PatchSampler.distinct_points`). Subnetwork s then runs on those D_s points
+    alone: each layer is per point and the poolings (max, mean, plane-weighted mean) and
+    the PCA frame see the same multiset of points, so the result is the same up to float
+    rounding, for D_s / K of the work.
     """
     check_patches(patches, config)
     model = build(config)
+    distinct = _check_distinct(distinct_points, config)
+    if distinct is not None:
+        if train:
+            raise ValueError("distinct_points is for inference")
+        return _apply_distinct(variables, patches, config, distinct, chunk_size)
     if train:
         if chunk_size is not None:
             raise ValueError("chunk_size is for inference: BatchNorm's batch statistics in "
@@ -393,23 +412,67 @@ def apply(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
         (normal, extras), updates = model.apply(variables, patches, True,
                                                 mutable=["batch_stats"])
         extras = dict(extras, batch_stats=updates["batch_stats"])
-    elif chunk_size is None or chunk_size >= patches.shape[0]:
-        normal, extras = model.apply(variables, patches, False)
     else:
-        normal, extras = _apply_in_chunks(model, variables, patches, int(chunk_size))
+        normal, extras = _in_chunks(lambda x: model.apply(variables, x, False), patches,
+                                    chunk_size)
     chex.assert_shape(normal, (patches.shape[0], 3))
     return normal, extras
 
 
-def _apply_in_chunks(model: NormalEstimator, variables: Variables, patches: jnp.ndarray,
-                     chunk: int):
-    """Inference `model.apply` over chunks of `chunk` patches (zero-padded at the end)."""
+def _check_distinct(distinct_points: Sequence[int] | None,
+                    config: ModelConfig) -> tuple[int, ...] | None:
+    """`distinct_points` as a tuple, or None when every scale uses all K points."""
+    if distinct_points is None:
+        return None
+    distinct = tuple(int(d) for d in distinct_points)
+    k = config.num_points
+    if len(distinct) != config.num_scales or any(d < 1 or k % d for d in distinct):
+        raise ValueError(f"distinct_points must give one divisor of K = {k} per scale "
+                         f"({config.num_scales}), got {distinct_points}")
+    return None if all(d == k for d in distinct) else distinct
+
+
+def _apply_distinct(variables: Variables, patches: jnp.ndarray, config: ModelConfig,
+                    distinct: tuple[int, ...], chunk_size: int | None):
+    """Inference with subnetwork s on the first distinct[s] points of its patches: the
+    stacked parameters are sliced per scale (the vmap of `NormalEstimator` needs one K)."""
+    k = config.num_points
+    params, stats = variables["params"], variables.get("batch_stats", {})
+
+    def scale_variables(s: int) -> Variables:
+        return {name: jax.tree.map(lambda x: x[s], tree["scales"])
+                for name, tree in (("params", params), ("batch_stats", stats)) if "scales" in tree}
+
+    def gate_variables() -> Variables:
+        return {name: tree["gate"] for name, tree in (("params", params), ("batch_stats", stats))
+                if "gate" in tree}
+
+    def run(x: jnp.ndarray):
+        outs = []
+        for s, d in enumerate(distinct):
+            out = SingleScaleNet(config).apply(scale_variables(s), x[:, s, :d], False)
+            out["point_logits"] = jnp.tile(out["point_logits"], (1, k // d))
+            outs.append(out)
+        out = {name: jnp.stack([o[name] for o in outs], axis=1) for name in outs[0]}
+        if config.num_scales > 1:
+            gate_in = out["global_feature"].reshape(x.shape[0], -1)
+            scale_logits = ScaleGate(config).apply(gate_variables(), gate_in, False)
+        else:
+            scale_logits = jnp.zeros((x.shape[0], 1), jnp.float32)
+        return _select_scale(out, scale_logits)
+
+    normal, extras = _in_chunks(run, patches, chunk_size)
+    chex.assert_shape(normal, (patches.shape[0], 3))
+    return normal, extras
+
+
+def _in_chunks(fn, patches: jnp.ndarray, chunk: int | None):
+    """fn(patches), or over chunks of `chunk` patches (zero-padded at the end) in a lax.map."""
+    if chunk is None or chunk >= patches.shape[0]:
+        return fn(patches)
     if chunk < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk}")
-    return pooling.chunked(lambda x: model.apply(variables, x, False), chunk, patches)
-
-
-# --- composing single-scale networks into a multi-scale one ----------------------------
+    return pooling.chunked(fn, int(chunk), patches)
 
 
 def stack_subnetworks(single_scale: Sequence[Variables], multi: Variables) -> Variables:
@@ -429,58 +492,3 @@ def stack_subnetworks(single_scale: Sequence[Variables], multi: Variables) -> Va
         chex.assert_trees_all_equal_shapes(tree["scales"], multi[collection]["scales"])
         out[collection] = tree
     return out
-
-
-# --- size and cost ---------------------------------------------------------------------
-
-
-def count_params(params: Any) -> int:
-    """Number of scalars in a parameter pytree."""
-    return int(sum(np.prod(np.shape(x)) for x in jax.tree.leaves(params)))
-
-
-def expected_param_count(config: ModelConfig) -> int:
-    """The parameter count derived from the layer widths alone (checks `init`)."""
-
-    def dense(i, o, bias=True):
-        return i * o + (o if bias else 0)
-
-    def mlp(i, widths):
-        total = 0
-        for w in widths:
-            total += dense(i, w) + 2 * w  # BatchNorm scale and bias
-            i = w
-        return total
-
-    def transformer(i, out):
-        return (mlp(i, config.stn_point_widths)
-                + mlp(config.stn_point_widths[-1], config.stn_fc_widths)
-                + dense(config.stn_fc_widths[-1], out))
-
-    c1, c2 = config.point_widths_1[-1], config.point_widths_2[-1]
-    per_scale = transformer(3, 4) + mlp(3, config.point_widths_1) + mlp(c1, config.point_widths_2)
-    if config.feature_transform:
-        per_scale += transformer(c1, c1 * c1)
-    if config.plane_classifier:
-        w0 = config.classifier_widths[0]
-        per_scale += dense(c1, w0) + dense(c2, w0, bias=False) + 2 * w0
-        per_scale += mlp(w0, config.classifier_widths[1:]) + dense(config.classifier_widths[-1], 1)
-    per_scale += mlp(c2, config.head_widths) + dense(config.head_widths[-1], 3)
-    total = config.num_scales * per_scale
-    if config.num_scales > 1:
-        total += (mlp(config.num_scales * c2, config.gate_widths)
-                  + dense(config.gate_widths[-1], config.num_scales))
-    return total
-
-
-def forward_flops_per_patch(config: ModelConfig, *, batch_size: int = 64,
-                            variables: Variables | None = None) -> float:
-    """Forward FLOPs per patch in inference mode, from XLA's cost analysis of `apply`."""
-    if variables is None:
-        variables = init(jax.random.key(0), config)
-    patches = jnp.zeros((batch_size, config.num_scales, config.num_points, 3), jnp.float32)
-    compiled = jax.jit(lambda v, p: apply(v, p, config=config)).lower(variables, patches).compile()
-    cost = compiled.cost_analysis()
-    if isinstance(cost, list):  # older jax returns one dict per device
-        cost = cost[0]
-    return float(cost["flops"]) / batch_size

@@ -159,3 +159,48 @@ def test_knn_counts_follow_the_scales_and_are_validated():
     with pytest.raises(InputError, match="one neighbour count >= 1 per scale"):
         PatchSampler(np.random.default_rng(0).standard_normal((50, 3)), scales=(0.03,),
                      neighbourhood="knn", neighbours=(0,))
+
+
+def test_distinct_points_are_the_knn_counts_that_divide_k_and_lead_each_patch():
+    rng = np.random.default_rng(3)
+    pts = rng.standard_normal((400, 3))
+    sampler = PatchSampler(pts, scales=(0.02, 0.03, 0.04), num_points=64,
+                           neighbourhood="knn", neighbours=(16, 48, 100))
+    assert sampler.distinct_points == (16, 64, 64)  # 48 does not divide 64; 100 >= 64
+    idx = sampler.point_indices(np.arange(7), np.random.default_rng(0))
+    first = idx[:, 0, :16]
+    np.testing.assert_array_equal(idx[:, 0], np.tile(first, (1, 4)))  # tiled, in order
+    assert all(len(set(row.tolist())) == 16 for row in first)
+    bbox = PatchSampler(pts, scales=(0.2,), num_points=64)
+    assert bbox.distinct_points == (64,)
+
+
+def test_prediction_on_distinct_points_equals_the_network_on_tiled_patches():
+    # The fast inference of K_s < K (each subnetwork on its K_s distinct points) must give
+    # the network's output on the tiled K-point patches.
+    from jaxnormals import nets
+
+    tiny = load_preset(CONFIGS / "tiny.py")
+    config = dataclasses.replace(tiny, model=dataclasses.replace(
+        tiny.model, scales=(0.02, 0.04), neighbourhood="knn", neighbours=(8, 32), num_points=32))
+    model = random_model(validate(config), seed=4)
+    rng = np.random.default_rng(5)
+    pts, _ = _noisy_sphere(3000, 0.002)
+    sampler = model.sampler(pts)
+    assert sampler.distinct_points == (8, 32)
+    patches = sampler.patches(rng.choice(3000, 40, replace=False), rng)
+    mc = model.config.model
+    full, full_extras = nets.apply(model.variables, patches, config=mc)
+    fast, fast_extras = nets.apply(model.variables, patches, config=mc,
+                                   distinct_points=sampler.distinct_points)
+    assert _angles(full, fast).max() < 1e-3
+    for key in ("scale_weights", "point_logits", "scale_normals"):
+        np.testing.assert_allclose(fast_extras[key], full_extras[key], atol=1e-4)
+    # ... and it is a real shortcut: on untiled patches the two differ.
+    shuffled = patches.copy()
+    shuffled[:, 0] = patches[:, 1]
+    other, _ = nets.apply(model.variables, shuffled, config=mc, distinct_points=(8, 32))
+    reference, _ = nets.apply(model.variables, shuffled, config=mc)
+    assert _angles(other, reference).max() > 1e-2
+    with pytest.raises(ValueError, match="divisor"):
+        nets.apply(model.variables, patches, config=mc, distinct_points=(5, 32))

@@ -9,7 +9,7 @@ import numpy as np
 import optax
 import pytest
 
-from jaxnormals import nets
+from jaxnormals import nets, netsize
 from jaxnormals.config import ModelConfig
 from jaxnormals.errors import InputError
 from jaxnormals.losses import multitask_loss
@@ -24,12 +24,12 @@ from tests.conftest import plane_patches, tiny_model_config
 ], ids=["paper-single", "paper-multi-ft", "tiny-ablation", "tiny-multi-weighted"])
 def test_param_count_matches_widths(config):
     variables = nets.init(jax.random.key(0), config)
-    assert nets.count_params(variables["params"]) == nets.expected_param_count(config)
+    assert netsize.count_params(variables["params"]) == netsize.expected_param_count(config)
 
 
 def test_paper_single_scale_size():
     # Hand count of the widths in METHOD.md (QSTN + backbone + classifier + head).
-    assert nets.expected_param_count(ModelConfig()) == 2_335_624
+    assert netsize.expected_param_count(ModelConfig()) == 2_335_624
 
 
 def test_transformer_is_identity_at_init():

@@ -68,12 +68,14 @@ def inference_chunk(model_config) -> int | None:
 
 
 @functools.lru_cache(maxsize=16)
-def _forward(model_config, with_logits: bool):
-    """One compiled network per (model config, logits wanted): patches -> Prediction."""
+def _forward(model_config, with_logits: bool, distinct_points: tuple[int, ...]):
+    """One compiled network per (model config, logits wanted, the patches' distinct point
+    counts, `PatchSampler.distinct_points`): patches -> Prediction."""
     chunk = inference_chunk(model_config)
 
     def run(variables, patches) -> Prediction:
-        normals, extras = nets.apply(variables, patches, config=model_config, chunk_size=chunk)
+        normals, extras = nets.apply(variables, patches, config=model_config, chunk_size=chunk,
+                                     distinct_points=distinct_points)
         return Prediction(normals=normals, scale_weights=extras["scale_weights"],
                           selected_scale=extras["selected_scale"],
                           point_logits=extras["point_logits"] if with_logits else None)
@@ -186,7 +188,7 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
     n = sampler.num_cloud_points
     query = np.arange(n) if query_indices is None else check_indices(
         query_indices, n, what="query_indices", allow_empty=False, name=name)
-    forward = _forward(mc, with_plane)
+    forward = _forward(mc, with_plane, sampler.distinct_points)
     variables = jax.device_put(model.variables)
     batches = block_batches(sampler, query, batch_size=batch_size, seed=seed,
                             block_start=block_start, with_labels=with_plane)

@@ -221,6 +221,17 @@ class PatchSampler:
         """The cloud's cKDTree (shared with callers that query the same points)."""
         return self._tree
 
+    @property
+    def distinct_points(self) -> tuple[int, ...]:
+        """Per scale, how many leading points of each patch are distinct: K_s under the knn
+        rule when K_s divides K (the patch is those points tiled K / K_s times, see
+        `_knn_indices`), else K. `nets.apply(..., distinct_points=...)` runs each subnetwork
+        on that many points only."""
+        k = self.num_points
+        if self.neighbours is None:
+            return (k,) * len(self.scales)
+        return tuple(ks if ks < k and k % ks == 0 else k for ks in self.neighbours)
+
     def patch_radii(self, center_indices: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """(B, S) float64 radius of each patch (the cloud's units) around the given centres."""
         return self._select(self._check_indices(center_indices), rng)[1]
