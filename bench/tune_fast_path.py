@@ -21,7 +21,8 @@ import numpy as np
 
 from jaxnormals import baselines, io, predict
 
-THRESHOLDS = (0.0005, 0.001, 0.002, 0.004, 0.008, 0.012, 0.016, 0.024, 0.032)
+THRESHOLDS = (0.0005, 0.001, 0.002, 0.004, 0.008, 0.012, 0.016, 0.024, 0.032, 0.04, 0.048,
+              0.064)
 
 
 def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:

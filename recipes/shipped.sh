@@ -7,7 +7,8 @@
 # completion marker, a run folder with its final checkpoint), and an interrupted training
 # run continues with --resume. Stage 9 starts from the stage-8 weights of the bbox lineage
 # (jaxnormals/weights/bbox-v1, made by the earlier recipe in MODEL_CARD.md) and fine-tunes
-# them with knn patches on clouds at many densities and scene scale.
+# them with knn patches on clouds at many densities and scene scale; stage 10 fine-tunes
+# stage 9 at 64 + 256 neighbours.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MESHES=${MESHES:-../shared/meshes/train}
@@ -52,8 +53,15 @@ train knn1 --init-from jaxnormals/weights/bbox-v1 --set model.neighbourhood=knn 
     --set model.num_points=256 --set train.normal_loss=squared --set train.learning_rate=3e-4 \
     --set train.epochs=6 --set data.patches_per_shape=100
 
-# 3. The fast path's threshold, chosen on the validation clouds, written with the weights.
-THRESHOLD=$(python bench/tune_fast_path.py --ckpt $RUNS/knn1 --data $DATA/varied \
+# 3. Stage 10: a small and a large neighbourhood for the gate to choose between (64 and 256
+#    neighbours; the 64-point scale is its 64 points tiled 4 times, which inference runs at a
+#    quarter of the work), fine-tuned from stage 9 on the same clouds.
+train knn2 --init-from $RUNS/knn1 --set model.neighbourhood=knn --set model.neighbours=64,256 \
+    --set model.num_points=256 --set train.normal_loss=squared --set train.learning_rate=2e-4 \
+    --set train.epochs=5 --set data.patches_per_shape=100
+
+# 4. The fast path's threshold, chosen on the validation clouds, written with the weights.
+THRESHOLD=$(python bench/tune_fast_path.py --ckpt $RUNS/knn2 --data $DATA/varied \
     | tail -1 | python -c "import json, sys; print(json.load(sys.stdin)['chosen_threshold'])")
-jaxnormals export $RUNS/knn1 -o jaxnormals/weights/default --set inference.fast_variation=$THRESHOLD
+jaxnormals export $RUNS/knn2 -o jaxnormals/weights/default --set inference.fast_variation=$THRESHOLD
 echo "shipped: jaxnormals/weights/default (fast path threshold $THRESHOLD)"
