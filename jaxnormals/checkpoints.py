@@ -17,6 +17,7 @@ its holder dies, however it dies.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import errno
 import fcntl
 import json
@@ -34,25 +35,62 @@ import orbax.checkpoint as ocp
 from orbax.checkpoint.path import step as ocp_step
 
 from jaxnormals import config as config_lib
-from jaxnormals.errors import CheckpointError, ConfigError
+from jaxnormals.errors import CheckpointError, ConfigError, InputError
+from jaxnormals.io import atomic_write
 
 # Bumped when a change makes old checkpoints unreadable by this code.
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 INFO_FILE = "model_info.json"
 LOCK_FILE = "lock"
+METRICS_FILE = "metrics.jsonl"
+CHECKPOINT_KINDS = ("last", "best")
 
 
 class RunFolderBusy(CheckpointError):
     """Another live process holds the run folder's lock (`run_lock`)."""
 
 
-def run_paths(run_dir: str | os.PathLike) -> dict[str, Path]:
-    """The fixed layout of a run folder."""
-    root = Path(run_dir)
-    return {"root": root, "config": root / CONFIG_FILE, "info": root / INFO_FILE,
-            "last": root / "checkpoints" / "last", "best": root / "checkpoints" / "best",
-            "metrics": root / "metrics.jsonl"}
+@dataclasses.dataclass(frozen=True)
+class RunPaths:
+    """The fixed layout of a run folder (the module docstring lists it).
+
+    Attributes:
+      root: the run folder.
+    """
+
+    root: Path
+
+    def __post_init__(self):
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def config(self) -> Path:
+        return self.root / CONFIG_FILE
+
+    @property
+    def info(self) -> Path:
+        return self.root / INFO_FILE
+
+    @property
+    def last(self) -> Path:
+        """The folder of the latest train states."""
+        return self.checkpoints("last")
+
+    @property
+    def best(self) -> Path:
+        """The folder of the train state with the lowest validation RMSE."""
+        return self.checkpoints("best")
+
+    @property
+    def metrics(self) -> Path:
+        return self.root / METRICS_FILE
+
+    def checkpoints(self, which: str) -> Path:
+        """The checkpoint folder `which` ("last" or "best")."""
+        if which not in CHECKPOINT_KINDS:
+            raise ValueError(f"which must be one of {CHECKPOINT_KINDS}, got {which!r}")
+        return self.root / "checkpoints" / which
 
 
 @contextlib.contextmanager
@@ -107,40 +145,38 @@ def run_lock(run_dir: str | os.PathLike, *, process_index: int = 0) -> Iterator[
 
 def write_run_header(run_dir: str | os.PathLike, config: config_lib.Config) -> None:
     """Writes config.json and model_info.json (format version) into a run folder."""
-    paths = run_paths(run_dir)
+    paths = RunPaths(run_dir)
     try:
-        paths["root"].mkdir(parents=True, exist_ok=True)
-        config_lib.save_json(config, paths["config"])
-        tmp = paths["info"].with_suffix(".tmp")
-        tmp.write_text(json.dumps({"format_version": FORMAT_VERSION,
-                                   "package": "jaxnormals"}) + "\n")
-        os.replace(tmp, paths["info"])
-    except OSError as e:
-        raise CheckpointError(f"cannot write the run folder {paths['root']}: "
-                              f"{e.strerror or e}") from e
+        paths.root.mkdir(parents=True, exist_ok=True)
+        config_lib.save_json(config, paths.config)
+        info = {"format_version": FORMAT_VERSION, "package": "jaxnormals"}
+        atomic_write(paths.info, (json.dumps(info) + "\n").encode())
+    except (OSError, InputError) as e:
+        reason = e.strerror or e if isinstance(e, OSError) else e
+        raise CheckpointError(f"cannot write the run folder {paths.root}: {reason}") from e
 
 
 def read_run_config(run_dir: str | os.PathLike) -> config_lib.Config:
     """The Config of a run folder; CheckpointError if missing, unreadable or incompatible."""
-    paths = run_paths(run_dir)
-    if not paths["root"].is_dir():
-        raise CheckpointError(f"checkpoint folder {paths['root']} does not exist")
-    if not paths["config"].is_file():
-        raise CheckpointError(f"{paths['root']} is not a jaxnormals run folder: "
+    paths = RunPaths(run_dir)
+    if not paths.root.is_dir():
+        raise CheckpointError(f"checkpoint folder {paths.root} does not exist")
+    if not paths.config.is_file():
+        raise CheckpointError(f"{paths.root} is not a jaxnormals run folder: "
                               f"{CONFIG_FILE} is missing")
-    if paths["info"].is_file():
+    if paths.info.is_file():
         try:
-            version = json.loads(paths["info"].read_text()).get("format_version")
+            version = json.loads(paths.info.read_text()).get("format_version")
         except json.JSONDecodeError as e:
-            raise CheckpointError(f"{paths['info']} is not valid JSON: {e}") from None
+            raise CheckpointError(f"{paths.info} is not valid JSON: {e}") from None
         if version != FORMAT_VERSION:
             raise CheckpointError(
-                f"{paths['root']} was written by checkpoint format {version}; this jaxnormals "
+                f"{paths.root} was written by checkpoint format {version}; this jaxnormals "
                 f"reads format {FORMAT_VERSION}: retrain, or use the matching version")
     try:
-        return config_lib.load_json(paths["config"])
+        return config_lib.load_json(paths.config)
     except (json.JSONDecodeError, ConfigError, TypeError) as e:
-        raise CheckpointError(f"{paths['config']} is not a config of this jaxnormals "
+        raise CheckpointError(f"{paths.config} is not a config of this jaxnormals "
                               f"version: {e}") from None
 
 
@@ -249,13 +285,13 @@ def restore_variables(run_dir: str | os.PathLike, like: dict[str, Any], *,
     Returns:
       (variables, meta) of the checkpoint.
     """
-    paths = run_paths(run_dir)
+    paths = RunPaths(run_dir)
     for kind in ((which, "last") if which == "best" else (which,)):
-        if not paths[kind].is_dir():
+        if not paths.checkpoints(kind).is_dir():
             continue
-        mgr = manager(paths[kind], max_to_keep=2)
+        mgr = manager(paths.checkpoints(kind), max_to_keep=2)
         restored = restore(mgr, {"variables": like})
         if restored is not None:
             return restored[0]["variables"], restored[1]
-    raise CheckpointError(f"{paths['root']} has no complete checkpoint under checkpoints/ "
+    raise CheckpointError(f"{paths.root} has no complete checkpoint under checkpoints/ "
                           f"(training never saved one, or it was deleted)")

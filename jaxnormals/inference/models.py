@@ -133,8 +133,7 @@ def export_model(model: Model, out_dir: str | os.PathLike) -> Path:
     """
     out = Path(out_dir)
     checkpoints.write_run_header(out, model.config)
-    paths = checkpoints.run_paths(out)
-    mgr = checkpoints.manager(paths["best"], max_to_keep=1)
+    mgr = checkpoints.manager(checkpoints.RunPaths(out).best, max_to_keep=1)
     checkpoints.save(mgr, 0, {"variables": model.variables}, {"exported": True})
     mgr.close()
     return out
