@@ -308,7 +308,7 @@ def test_resume_after_a_kill_during_the_first_save_starts_afresh(small_data, tmp
     def reached(*args, **kwargs):
         raise _Reached  # the resume decision was taken: stop before compiling
 
-    monkeypatch.setattr(training, "make_train_step", reached)
+    monkeypatch.setattr(training.loop, "make_train_step", reached)
     with pytest.raises(_Reached):
         training.train_and_evaluate(config, workdir, resume=True, progress=False)
 
@@ -400,7 +400,7 @@ def test_a_nan_batch_stops_the_run_cleanly_with_the_checkpoint_intact(small_data
                 out = out.replace(patches=patches)
             return out
 
-    monkeypatch.setattr(training, "TrainBatches", PoisonedBatches)
+    monkeypatch.setattr(training.loop, "TrainBatches", PoisonedBatches)
     config = config_lib.override(config_lib.load_preset(ROOT / "configs" / "tiny.py"),
                                  [f"data.data_dir={small_data}", *TRAIN_SETS])
     workdir = tmp_path / "run"

@@ -190,7 +190,7 @@ def test_divergence_stops_with_checkpoint_intact(tiny_data, tmp_path, monkeypatc
             out = out.replace(patches=np.full_like(out.patches, np.nan))
         return out
 
-    monkeypatch.setattr(training, "device_batch", poisoned)
+    monkeypatch.setattr(training.loop, "device_batch", poisoned)
     with pytest.raises(training.TrainingDiverged, match="NaN"):
         training.train_and_evaluate(cfg, tmp_path / "run", progress=False)
     model = load_model(tmp_path / "run", which="last")
@@ -208,10 +208,10 @@ def test_ctrl_c_saves_a_checkpoint(tiny_data, tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(batch)
 
-    monkeypatch.setattr(training, "device_batch", interrupt)
+    monkeypatch.setattr(training.loop, "device_batch", interrupt)
     with pytest.raises(KeyboardInterrupt):
         training.train_and_evaluate(cfg, tmp_path / "run", progress=False)
-    monkeypatch.setattr(training, "device_batch", real)
+    monkeypatch.setattr(training.loop, "device_batch", real)
     saved = sorted(int(p.name) for p in (tmp_path / "run/checkpoints/last").iterdir()
                    if p.name.isdigit())
     assert saved and 1 <= saved[-1] <= 10
@@ -307,7 +307,7 @@ def test_sigterm_stops_at_a_step_boundary_with_a_checkpoint(tiny_data, short_run
             os.kill(os.getpid(), signal.SIGTERM)
         return real(batch)
 
-    monkeypatch.setattr(training, "device_batch", terminate)
+    monkeypatch.setattr(training.loop, "device_batch", terminate)
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(training.Interrupted, match="stopped by SIGTERM at step") as info:
         training.train_and_evaluate(cfg, tmp_path / "run", progress=False)
@@ -315,7 +315,7 @@ def test_sigterm_stops_at_a_step_boundary_with_a_checkpoint(tiny_data, short_run
     step = info.value.step
     assert info.value.signum == signal.SIGTERM and 1 <= step < 12  # mid-epoch (64 steps)
     assert _saved_steps(tmp_path / "run") == [step]
-    monkeypatch.setattr(training, "device_batch", real)
+    monkeypatch.setattr(training.loop, "device_batch", real)
     summary = training.train_and_evaluate(cfg, tmp_path / "run", resume=True, progress=False)
     assert summary["steps"] == 12
     chex.assert_trees_all_close(load_model(tmp_path / "run", which="last").variables,
@@ -336,14 +336,14 @@ def test_time_based_checkpoints_save_mid_epoch_and_resume_exactly(tiny_data, sho
             raise RuntimeError("the machine went away")
         return real(batch)
 
-    monkeypatch.setattr(training, "device_batch", crash)
+    monkeypatch.setattr(training.loop, "device_batch", crash)
     with pytest.raises(RuntimeError, match="went away"):
         training.train_and_evaluate(every, tmp_path / "run", progress=False)
     assert _saved_steps(tmp_path / "run") == [6, 7]  # one per step; the newest two kept
     mgr = checkpoints.manager(tmp_path / "run/checkpoints/last", max_to_keep=2)
     assert checkpoints.restore(mgr, {})[1] == {"epoch": 0, "next_batch": 7, "step": 7,
                                                "best_val_rmse": None, "val_history": []}
-    monkeypatch.setattr(training, "device_batch", real)
+    monkeypatch.setattr(training.loop, "device_batch", real)
     training.train_and_evaluate(every, tmp_path / "run", resume=True, progress=False)
     chex.assert_trees_all_close(load_model(tmp_path / "run", which="last").variables,
                                 load_model(short_run, which="last").variables, atol=1e-6)
