@@ -413,7 +413,7 @@ def _coerce(value: Any, hint: Any, name: str) -> Any:
     if origin is tuple:
         item = args[0]
         if isinstance(value, str):
-            value = [v for v in value.split(",") if v.strip()]
+            value = [v.strip() for v in value.split(",") if v.strip()]
         return tuple(_coerce(v, item, name) for v in value)
     try:
         if hint is bool:
