@@ -84,7 +84,7 @@ def validation_rmse(model: Model, clouds, *, points_per_cloud: int, seed: int = 
     return float(np.mean(values))
 
 
-# --- the loop ----------------------------------------------------------------------------
+# --- initialisation and the metrics log --------------------------------------------------
 
 
 def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) -> dict[str, Any]:
@@ -127,6 +127,8 @@ def _log(path: Path, record: dict[str, Any]) -> None:
     with open(path, "a") as f:
         f.write(json.dumps(record) + "\n")
 
+
+# --- the loop ----------------------------------------------------------------------------
 
 
 def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bool = False,
