@@ -88,9 +88,10 @@ def test_meta_of_earlier_versions_is_read():
     assert LoopState.from_meta(old, s).validation_pending  # epoch 2 ended, not validated
     old = dict(old, epoch=0, step=8)  # epoch 1 ended: no validation follows it
     assert LoopState.from_meta(old, s) == LoopState(step=8)
-    exported = {"epoch": 2, "next_batch": 0, "best_val_rmse": 7.25, "step": 16,
+    validated = {"epoch": 2, "next_batch": 0, "best_val_rmse": 7.25, "step": 16,
                 "val_history": [{"epochs_completed": 2, "step": 16, "val_rmse": 7.25}]}
-    assert LoopState.from_meta(exported, s).validations == (Validation(2, 16, 7.25),)
+    assert LoopState.from_meta(validated, s).validations == (Validation(2, 16, 7.25),)
+    assert LoopState.from_meta({"epoch": 0, "next_batch": 3, "step": 3}, s) == LoopState(step=3)
 
 
 def test_a_checkpoint_from_epochs_of_another_length_is_refused():

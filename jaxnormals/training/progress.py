@@ -156,8 +156,9 @@ class LoopState:
                 f"data.patches_per_shape or the training list changed); resume with the "
                 f"run's config")
         validations = tuple(Validation(int(v["epochs_completed"]), int(v["step"]),
-                                       float(v["val_rmse"])) for v in meta["val_history"])
-        best = meta["best_val_rmse"]
+                                       float(v["val_rmse"]))
+                            for v in meta.get("val_history", ()))
+        best = meta.get("best_val_rmse")
         return cls(step=step, validations=validations,
                    best_val_rmse=None if best is None else float(best),
                    validation_pending=batch == spe and schedule.validation_due(step))
