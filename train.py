@@ -8,8 +8,9 @@
     python train.py --workdir runs/x --resume               # continue an interrupted run
     python train.py --set train.learning_rate=3e-4 --set model.pooling=mean
 
-Multi-host: call `jax.distributed.initialize()` first (see the README); the batch is
-split over every device of the mesh.
+Several processes or hosts: start the same command in each with --distributed (see the
+README): every process samples its own rows of each batch and the gradients are averaged
+over every device of every process.
 """
 
 from __future__ import annotations
@@ -46,13 +47,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override any config field (repeatable)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() first (multi-host); without the "
-                   "three options below JAX detects the cluster (SLURM, Open MPI, TPU, ...)")
-    p.add_argument("--coordinator", help="with --distributed: host:port of process 0")
-    p.add_argument("--num-processes", type=int, help="with --distributed: number of hosts")
-    p.add_argument("--process-id", type=int, help="with --distributed: this host's index")
-    return p.parse_args(argv)
+    flags.add_distributed(p, work="each batch (every process samples its own rows)")
+    args = p.parse_args(argv)
+    flags.check_distributed(p, args)
+    return args
 
 
 def _runs(text: str) -> str:
@@ -97,18 +95,21 @@ def main(argv=None) -> int:
 
     try:
         config = build_config(args)
-        if args.distributed:
-            import jax
+        if args.distributed:  # before anything touches a device
+            from jaxnormals import distributed
 
-            jax.distributed.initialize(coordinator_address=args.coordinator,
-                                       num_processes=args.num_processes,
-                                       process_id=args.process_id)
+            distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+        import jax
+
         from jaxnormals.training import train_and_evaluate
 
+        main_process = jax.process_index() == 0  # only process 0 prints
         workdir = args.workdir or os.path.join(
             "runs", f"{config.name}-" + "-".join(f"{s:g}" for s in config.model.scales))
-        print(f"training {config.name} at scales {config.model.scales} into {workdir}",
-              file=sys.stderr)
+        if main_process:
+            print(f"training {config.name} at scales {config.model.scales} into {workdir}"
+                  + (f" ({jax.process_count()} processes)" if jax.process_count() > 1 else ""),
+                  file=sys.stderr)
         summary = train_and_evaluate(config, workdir, resume=args.resume,
                                      progress=not args.no_progress)
     except JaxNormalsError as e:
@@ -121,7 +122,8 @@ def main(argv=None) -> int:
               else "interrupted: checkpoint saved; continue with --resume", file=sys.stderr)
         return 128 + int(signum)
     summary.pop("final_state")
-    print(json.dumps(summary))
+    if main_process:
+        print(json.dumps(summary))
     return 0
 
 

@@ -5,6 +5,8 @@
     jaxnormals predict a.laz b.e57 scans/ -o results/           # many files, one model load
     jaxnormals predict rgb.txt -o out.txt --columns x,y,z,r,g,b --viewpoint 0,0,10
     jaxnormals export runs/a runs/b -o runs/soup                # weight average of runs
+    jaxnormals predict big.ply -o out.ply --distributed \
+        --coordinator host0:1234 --num-processes 2 --process-id 0  # and 1 on the other
     jaxnormals --version
 
 Every argument and path is checked before any work. Every expected failure (bad input
@@ -85,6 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="neighbours of the --orient graph")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    flags.add_distributed(p, work="the clouds (or each cloud's points)")
     e = sub.add_parser(
         "export", help="write a run's weights (or several runs' average) as a model folder",
         description="Writes the variables of a training run, without optimizer state, as a "
@@ -126,7 +129,10 @@ def _export(args: argparse.Namespace) -> None:
 
 
 def _predict(args: argparse.Namespace) -> None:
-    from jaxnormals import predict  # imports JAX: only when needed
+    from jaxnormals import distributed, predict  # imports JAX: only when needed
+
+    if args.distributed:  # before anything touches a device
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
     def report(summary: dict) -> None:
         hood = summary["neighbourhood"]
@@ -158,7 +164,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     glibc's defaults).
     """
     runtime.tune_malloc()
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "predict":
+        flags.check_distributed(parser, args)
     try:
         if args.command == "predict":
             _predict(args)

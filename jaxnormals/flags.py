@@ -12,8 +12,9 @@ import math
 from collections.abc import Callable
 from importlib import metadata
 
-__all__ = ["add_version", "column_names", "comma_list", "finite_float", "non_negative_int",
-           "positive_float", "positive_int", "version", "viewpoint"]
+__all__ = ["add_distributed", "add_version", "check_distributed", "column_names", "comma_list",
+           "finite_float", "non_negative_int", "positive_float", "positive_int", "version",
+           "viewpoint"]
 
 
 def version() -> str:
@@ -29,6 +30,41 @@ def version() -> str:
 def add_version(parser: argparse.ArgumentParser) -> None:
     """Adds ``--version`` (prints ``jaxnormals X.Y.Z`` and exits)."""
     parser.add_argument("--version", action="version", version=f"jaxnormals {version()}")
+
+
+def add_distributed(parser: argparse.ArgumentParser, *, work: str) -> None:
+    """Adds ``--distributed`` and its three options (see `jaxnormals.distributed.initialize`).
+
+    Args:
+      parser: the parser (or sub-parser) to extend.
+      work: what the processes share, for the help text (e.g. "the clouds").
+    """
+    parser.add_argument(
+        "--distributed", action="store_true",
+        help=f"join a multi-process run (jax.distributed.initialize) and share {work} "
+             f"over its processes; start the same command in every process. Without the "
+             f"three options below they come from JAX_COORDINATOR_ADDRESS, "
+             f"JAX_NUM_PROCESSES and JAX_PROCESS_ID, else JAX detects the cluster (SLURM, "
+             f"Open MPI, ...)")
+    parser.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                        help="with --distributed: the address of process 0")
+    parser.add_argument("--num-processes", type=positive_int, default=None, metavar="P",
+                        help="with --distributed: the number of processes")
+    parser.add_argument("--process-id", type=non_negative_int, default=None, metavar="I",
+                        help="with --distributed: this process's index, 0 to P-1")
+
+
+def check_distributed(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuses --coordinator/--num-processes/--process-id without --distributed, and a
+    process id outside [0, --num-processes) (argparse's usage error, exit status 2)."""
+    given = [f for f in ("coordinator", "num_processes", "process_id")
+             if getattr(args, f) is not None]
+    if given and not args.distributed:
+        parser.error(f"--{given[0].replace('_', '-')} needs --distributed")
+    if (args.process_id is not None and args.num_processes is not None
+            and args.process_id >= args.num_processes):
+        parser.error(f"--process-id {args.process_id} must be below --num-processes "
+                     f"{args.num_processes}")
 
 
 def _integer(text: str, minimum: int, what: str) -> int:

@@ -12,14 +12,16 @@ the files and orients the result.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import jax
 import numpy as np
 
-from jaxnormals import io, orientation
+from jaxnormals import distributed, io, orientation
 from jaxnormals.checks import check_patch_overrides
 from jaxnormals.errors import InputError
 from jaxnormals.inference import (
@@ -145,6 +147,16 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
     in turn. An error stops at that cloud: the clouds before it are written, nothing of
     it or after it.
 
+    Several processes (`distributed.initialize` first; every process calls this with the
+    same arguments): with at least as many clouds as processes, the clouds are shared out
+    (`distributed.assign_files`, by size) and each process predicts and writes its own;
+    otherwise each cloud is split over every process (`predict_normals` with
+    ``across_processes``) and process 0 writes it. Either way the files are those of one
+    process, the progress bar and `report` are process 0's (`report` sees the other
+    processes' clouds after they are all done), and every process returns every summary.
+    An error on one process is raised on every process once the others have finished
+    (their clouds are written).
+
     Args:
       inputs: cloud files, or folders of them.
       output: the output file (one input) or folder; see `io.plan_outputs`.
@@ -175,27 +187,90 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
                              f"{other.suffix} files", path=other)
     m = resolve_model(model)
     check_scales(m, scales)
-    summaries = []
-    for src, dst in jobs:
-        cloud = io.read_cloud(src, columns=columns)
-        start = time.perf_counter()
-        used: dict[str, Any] = {}
-        normals = predict_normals(m, cloud.points, batch_size=batch_size, seed=seed,
-                                  chunk_size=chunk_size, radius=radius, neighbours=neighbours,
-                                  fast_variation=fast_variation, progress=progress,
-                                  name=src, summary=used)
-        normals = orient_normals(cloud.points, normals, orient=orient, viewpoint=viewpoint, k=k)
-        seconds = time.perf_counter() - start
-        io.save_cloud(dst, io.with_normals(cloud, normals), make_parents=True)
-        n = cloud.points.shape[0]
-        summary = {"input": str(src), "output": str(dst), "points": n, "model": m.name,
-                   "scales": m.scales, "seconds": seconds,
-                   "points_per_second": n / seconds if seconds > 0 else float("inf"),
-                   "neighbourhood": used}
-        if report is not None:
-            report(summary)
-        summaries.append(summary)
+    here, processes = jax.process_index(), jax.process_count()
+    split_files = processes > 1 and len(jobs) >= processes
+    owners = (distributed.assign_files([os.path.getsize(src) for src, _ in jobs])
+              if split_files else [here] * len(jobs))
+    main = distributed.is_main()
+    summaries: list[dict[str, Any] | None] = [None] * len(jobs)
+    failure: Exception | None = None
+    for j, (src, dst) in enumerate(jobs):
+        if owners[j] != here:
+            continue
+        try:
+            summaries[j] = _predict_one(
+                m, src, dst, columns=columns, orient=orient, viewpoint=viewpoint, k=k,
+                batch_size=batch_size, seed=seed, chunk_size=chunk_size, radius=radius,
+                neighbours=neighbours, fast_variation=fast_variation,
+                progress=progress and main, across_processes=processes > 1 and not split_files,
+                write=main or split_files)
+        except Exception as e:  # noqa: BLE001 - raised below, once every process knows
+            if processes == 1:
+                raise
+            failure = e
+        if processes > 1 and not split_files and distributed.agree_max([failure is not None])[0]:
+            if failure is not None:
+                raise failure
+            raise InputError(f"another process failed on {src} (process 0 writes it: see "
+                             f"its error)")
+        if failure is not None:
+            break
+        if report is not None and main:
+            report(summaries[j])
+    if split_files:
+        summaries = _share_summaries(summaries, failure, owners)
+        if report is not None and main:
+            for j, summary in enumerate(summaries):
+                if owners[j] != 0:
+                    report(summary)
     return summaries
+
+
+def _predict_one(m: Model, src, dst, *, columns, orient, viewpoint, k, batch_size, seed,
+                 chunk_size, radius, neighbours, fast_variation, progress, across_processes,
+                 write) -> dict[str, Any]:
+    """Reads, predicts, orients and (when `write`) writes one cloud; returns its summary."""
+    cloud = io.read_cloud(src, columns=columns)
+    start = time.perf_counter()
+    used: dict[str, Any] = {}
+    normals = predict_normals(m, cloud.points, batch_size=batch_size, seed=seed,
+                              chunk_size=chunk_size, radius=radius, neighbours=neighbours,
+                              fast_variation=fast_variation, progress=progress,
+                              name=src, summary=used, across_processes=across_processes)
+    if write:  # a process that does not write skips the orientation too
+        normals = orient_normals(cloud.points, normals, orient=orient, viewpoint=viewpoint,
+                                 k=k)
+    seconds = time.perf_counter() - start
+    if write:
+        io.save_cloud(dst, io.with_normals(cloud, normals), make_parents=True)
+    n = cloud.points.shape[0]
+    return {"input": str(src), "output": str(dst), "points": n, "model": m.name,
+            "scales": m.scales, "seconds": seconds,
+            "points_per_second": n / seconds if seconds > 0 else float("inf"),
+            "neighbourhood": used}
+
+
+def _share_summaries(summaries: list[dict[str, Any] | None], failure: Exception | None,
+                     owners: list[int]) -> list[dict[str, Any]]:
+    """Every process's summaries (and failures) on every process, in job order; raises this
+    process's failure, or an InputError naming another process's first failure."""
+    mine = {"summaries": {j: s for j, s in enumerate(summaries) if s is not None},
+            "error": None if failure is None else f"{type(failure).__name__}: {failure}"}
+    raw = np.frombuffer(json.dumps(mine).encode(), np.uint8)
+    parts = distributed.gather_rows(np.array([raw.size], np.int64))
+    every = distributed.gather_rows(raw)
+    shared: dict[int, dict[str, Any]] = {}
+    errors = []
+    for p, stop in enumerate(np.cumsum(parts)):
+        piece = json.loads(every[stop - parts[p]:stop].tobytes())
+        shared.update({int(j): s for j, s in piece["summaries"].items()})
+        if piece["error"] is not None:
+            errors.append(f"process {p}: {piece['error']}")
+    if failure is not None:
+        raise failure
+    if errors:
+        raise InputError("; ".join(errors))
+    return [shared[j] for j in range(len(owners))]
 
 
 def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, *,

@@ -9,10 +9,11 @@ import math
 import os
 from typing import Any
 
+import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxnormals import baselines
+from jaxnormals import baselines, distributed
 from jaxnormals.checks import check_cloud, check_indices, check_int, check_patch_overrides
 from jaxnormals.inference.models import Model
 from jaxnormals.inference.prediction import BLOCK, DEFAULT_BATCH_SIZE, predict
@@ -63,7 +64,8 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
                     neighbours: int | None = None, progress: bool = False,
                     name: str | os.PathLike | None = None,
                     summary: dict[str, Any] | None = None,
-                    fast_variation: float | None = None) -> np.ndarray:
+                    fast_variation: float | None = None,
+                    across_processes: bool = False) -> np.ndarray:
     """Unoriented normals at `query_indices` of a cloud, in bounded memory.
 
     The query is processed `chunk_size` positions at a time (rounded up to a multiple of
@@ -73,6 +75,13 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     At an isolated point (its smallest patch ball holds no other point, e.g. in a cloud
     of a few far-apart points) the network has no input; the PCA normal of its
     FALLBACK_NEIGHBOURS nearest points is returned there instead.
+
+    With `across_processes` (a run started with `distributed.initialize`), every process
+    calls this with the same cloud and arguments; each builds the sampler of the whole
+    cloud, runs the fast path on its share of the query and the network on its share of the
+    rest (BLOCK-aligned, with the blocks' own numbers), and the shares are gathered
+    (`distributed.gather_rows`): every process returns the normals of the whole query,
+    bit-identical to one process's (a patch depends on its block and seed only).
 
     Args:
       model: the model.
@@ -93,6 +102,8 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
       fast_variation: the fast path's threshold (see config.InferenceConfig; 0 = the
         network everywhere), or None for the model's ``config.inference.fast_variation``.
         Where the network runs, knn models give exactly the normals of the full network.
+      across_processes: split the work over every process of the run (see above); the
+        progress bar then counts this process's share.
     Returns:
       (M, 3) float32 unit normals (sign arbitrary).
     Raises:
@@ -116,24 +127,36 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
                                                             name=name)
     chunk = max(BLOCK, math.ceil(chunk / BLOCK) * BLOCK)
     label = None if name is None else os.fspath(name)
+    split = across_processes and jax.process_count() > 1
     out = np.empty((query.size, 3), dtype=np.float32)
-    bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=label or "predict",
-               smoothing=0.05)
     positions = np.arange(query.size)
-    if threshold > 0 and n >= inference.fast_neighbours:
+    fast = threshold > 0 and n >= inference.fast_neighbours
+    lo, hi = distributed.process_rows(query.size) if split else (0, query.size)
+    if fast:
         fast_normals, variation = baselines.pca_with_variation(
-            sampler.points, query, k=inference.fast_neighbours, tree=sampler.tree, workers=-1,
-            source=name)
+            sampler.points, query[lo:hi], k=inference.fast_neighbours, tree=sampler.tree,
+            workers=-1, source=name)
         flat = variation < threshold
+        if split:  # the flat points and their normals of every share
+            flat = distributed.gather_rows(flat)
+            fast_normals = distributed.gather_rows(fast_normals.astype(np.float32))
         out[flat] = fast_normals[flat]
         positions = np.flatnonzero(~flat)
-        bar.update(int(flat.sum()))
     if summary is not None:
         summary["fast_share"] = 1.0 - positions.size / query.size
-    for start in range(0, positions.size, chunk):
-        part = positions[start:start + chunk]
-        out[part] = predict(
-            model, points, query[part], batch_size=batch_size, seed=seed,
+    # The network's share: whole blocks of `positions`, numbered as in one process.
+    first, stop = distributed.process_rows(positions.size, align=BLOCK) if split else (
+        0, positions.size)
+    bar = tqdm(total=(stop - first) if split else query.size, unit="pt",
+               disable=not progress, desc=label or "predict", smoothing=0.05)
+    if not split:
+        bar.update(query.size - positions.size)
+    mine = np.empty((stop - first, 3), dtype=np.float32)
+    for start in range(first, stop, chunk):
+        part = np.arange(start, min(start + chunk, stop))
+        mine[part - first] = predict(
+            model, points, query[positions[part]], batch_size=batch_size, seed=seed,
             progress=bar, name=label, block_start=start // BLOCK, sampler=sampler).normals
+    out[positions] = distributed.gather_rows(mine) if split else mine
     bar.close()
     return out

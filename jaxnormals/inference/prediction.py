@@ -5,6 +5,10 @@ Reproducibility: the query is cut into blocks of ``BLOCK`` consecutive positions
 depends only on ``seed`` and the query order, not on ``batch_size`` nor on where a query is
 split (see `block_batches`); knn patches depend on (seed, the point) alone.
 
+Devices: each network call is split over `jax.local_devices()` (a 1-D mesh, the batch on
+its "data" axis, the weights replicated), so one process uses every local GPU or CPU device;
+each patch's normal is computed alone, so the split does not change it.
+
 Memory: the cloud and its cKDTree (O(N)), the (M, ...) outputs, and O(batch_size * S * K)
 of patches in flight; nothing of size N * K is ever allocated.
 """
@@ -12,12 +16,13 @@ of patches in flight; nothing of size N * K is ever allocated.
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import jax
 import numpy as np
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from jaxnormals import baselines, nets
@@ -83,6 +88,15 @@ def _forward(model_config, with_logits: bool, distinct_points: tuple[int, ...]):
     return jax.jit(run)
 
 
+def _placement(devices) -> tuple[NamedSharding | None, NamedSharding | None]:
+    """(batch, replicated) shardings over `devices`, or (None, None) for one device."""
+    devices = list(devices)
+    if len(devices) == 1:
+        return None, None
+    mesh = Mesh(np.array(devices), ("data",))
+    return NamedSharding(mesh, PartitionSpec("data")), NamedSharding(mesh, PartitionSpec())
+
+
 def block_batches(sampler: PatchSampler, query: np.ndarray, *, batch_size: int, seed: int,
                   block_start: int = 0, with_labels: bool = False,
                   ) -> Iterator[tuple[int, np.ndarray, np.ndarray | None]]:
@@ -143,7 +157,8 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
             normals: np.ndarray | None = None, batch_size: int = DEFAULT_BATCH_SIZE,
             seed: int = 0, keep_patches: bool = False, progress: bool | tqdm = False,
             name: str | None = None, block_start: int = 0,
-            sampler: PatchSampler | None = None) -> Prediction:
+            sampler: PatchSampler | None = None,
+            devices: Sequence[jax.Device] | None = None) -> Prediction:
     """Predicts normals at `query_indices` of a cloud (all points when None).
 
     The one prediction loop of the package: patches are cut block by block (see
@@ -168,6 +183,8 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
         of the whole query.
       sampler: ``model.sampler(points, normals)`` made earlier, to reuse its trees across
         calls; built when None.
+      devices: the devices each batch is split over (default ``jax.local_devices()``);
+        `batch_size` is rounded up to a multiple of their number.
     Returns:
       a `Prediction` of NumPy arrays.
     Raises:
@@ -189,7 +206,10 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
     query = np.arange(n) if query_indices is None else check_indices(
         query_indices, n, what="query_indices", allow_empty=False, name=name)
     forward = _forward(mc, with_plane, sampler.distinct_points)
-    variables = jax.device_put(model.variables)
+    rows, replicated = _placement(jax.local_devices() if devices is None else devices)
+    if rows is not None:
+        batch_size = -(-batch_size // rows.mesh.size) * rows.mesh.size
+    variables = jax.device_put(model.variables, replicated)
     batches = block_batches(sampler, query, batch_size=batch_size, seed=seed,
                             block_start=block_start, with_labels=with_plane)
     parts: list[Prediction] = []
@@ -198,7 +218,8 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
                leave=False) if own_bar else progress
     with prefetch(batches, size=2) as stream:
         for count, patches, labels in stream:
-            part = jax.device_get(forward(variables, patches)).replace(
+            on_devices = patches if rows is None else jax.device_put(patches, rows)
+            part = jax.device_get(forward(variables, on_devices)).replace(
                 plane_labels=labels, patches=patches if keep_patches else None)
             parts.append(jax.tree.map(lambda a, count=count: a[:count], part))
             bar.update(count)
