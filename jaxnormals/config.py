@@ -127,6 +127,11 @@ class DataConfig:
     val_points_per_cloud: int = 1000
     # Batches prepared ahead by the background sampler thread.
     prefetch: int = 2
+    # Random-number shards per training batch: its rows are cut into this many equal parts,
+    # each drawn from its own generator, so that P processes (P dividing it) sample only
+    # their own rows. 1: one generator per batch; 0: the run's process count (resolved when
+    # training starts and saved so). Runs equal one another when this value is equal.
+    batch_shards: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,6 +232,9 @@ def validate(config: Config) -> Config:
         raise ConfigError(f"data.patches_per_shape must be >= 1, got {d.patches_per_shape}")
     if t.batch_size < 1 or t.epochs < 1:
         raise ConfigError("train.batch_size and train.epochs must be >= 1")
+    if d.batch_shards < 0 or (d.batch_shards and t.batch_size % d.batch_shards):
+        raise ConfigError(f"data.batch_shards must be 0 or a divisor of train.batch_size "
+                          f"{t.batch_size}, got {d.batch_shards}")
     if t.optimizer not in OPTIMIZERS:
         raise ConfigError(f"train.optimizer must be one of {OPTIMIZERS}, got {t.optimizer!r}")
     if t.lr_schedule not in SCHEDULES:

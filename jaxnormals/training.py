@@ -7,7 +7,8 @@
 The step is one pure function, jitted once with the state donated; data parallelism is
 `jit` with shardings over a 1-D device mesh (batch split on the "data" axis, parameters
 replicated), so the same code runs on one CPU, on N devices, on a GPU, and across processes
-started with `jax.distributed.initialize` (each process feeds the rows of its devices).
+started with `distributed.initialize` (each process samples and feeds only the rows of its
+devices, `TrainBatches(rows=...)`; the step's gradient mean spans every process).
 
 The loop stops cleanly: SIGINT (Ctrl-C) and SIGTERM (how cluster schedulers stop jobs) are
 acted on at the next step boundary, where the "last" checkpoint is saved at the exact step
@@ -16,6 +17,7 @@ and `Interrupted` is raised; `train.checkpoint_every_minutes` also saves it mid-
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -31,11 +33,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
-from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from jaxnormals import checkpoints, nets
+from jaxnormals import checkpoints, distributed, nets
 from jaxnormals.config import Config, same_network, same_parameters, validate
 from jaxnormals.datasets import pcpnet
 from jaxnormals.errors import CheckpointError, ConfigError, JaxNormalsError
@@ -43,6 +44,9 @@ from jaxnormals.inference import Model, predict
 from jaxnormals.losses import multitask_loss
 from jaxnormals.metrics import rmse_deg
 from jaxnormals.sampling import PatchBatch, PatchSampler, TrainBatches, prefetch
+
+# The mesh helpers live in `distributed`; these names are kept for callers of this module.
+data_mesh, batch_sharding = distributed.data_mesh, distributed.batch_sharding
 
 
 class TrainingDiverged(JaxNormalsError):
@@ -125,22 +129,6 @@ def checkpoint_due(now_s: float, saved_s: float, every_minutes: float) -> bool:
     return every_minutes > 0 and now_s - saved_s >= 60.0 * every_minutes
 
 
-def agree_across_processes(values: Sequence[float]) -> np.ndarray:
-    """The element-wise maximum of `values` over every process (one small all-gather);
-    `values` themselves when there is one process. Lets every process of a run take the
-    same decision (stop, save) at the same step.
-
-    Args:
-      values: (V,) numbers, exactly representable in float32 (flags, signal numbers).
-    Returns:
-      (V,) float32.
-    """
-    values = np.asarray(values, np.float32)
-    if jax.process_count() == 1:
-        return values
-    return np.asarray(multihost_utils.process_allgather(values)).max(axis=0)
-
-
 @struct.dataclass
 class TrainState:
     """Everything the step updates. ``step`` counts optimizer steps taken."""
@@ -192,27 +180,6 @@ def device_batch(batch: PatchBatch) -> PatchBatch:
                       plane_labels=batch.plane_labels)
 
 
-def data_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
-    """A 1-D mesh with axis "data" over the given devices (default: every device of every
-    process; on one host, its local devices)."""
-    devices = list(jax.devices() if devices is None else devices)
-    return Mesh(np.array(devices), ("data",))
-
-
-def to_global(batch: PatchBatch, sharding: NamedSharding) -> PatchBatch:
-    """Moves a host batch to the devices, split on the batch axis.
-
-    Every process builds the same global batch (same seed); with several processes each
-    contributes the rows of its own devices.
-    """
-    if jax.process_count() == 1:
-        return jax.device_put(batch, sharding)
-    rows = slice(*(len(batch.patches) * np.array([jax.process_index(), jax.process_index() + 1])
-                   // jax.process_count()))
-    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, x[rows]),
-                        batch)
-
-
 def train_step_fn(config: Config, *, total_steps: int = 1):
     """The pure (un-jitted) step ``(state, batch) -> (state, metrics)``.
 
@@ -254,11 +221,6 @@ def make_train_step(config: Config, *, total_steps: int = 1, mesh: Mesh | None =
     replicated = NamedSharding(mesh, PartitionSpec())
     return jax.jit(step, donate_argnums=0, in_shardings=(replicated, batch_sharding(mesh)),
                    out_shardings=(replicated, replicated))
-
-
-def batch_sharding(mesh: Mesh) -> NamedSharding:
-    """Leading (batch) axis split over the mesh's "data" axis."""
-    return NamedSharding(mesh, PartitionSpec("data"))
 
 
 # --- data --------------------------------------------------------------------------------
@@ -348,10 +310,13 @@ def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bo
     or SIGTERM stops at the next step boundary with a checkpoint saved and raises
     `Interrupted`. A non-finite loss stops with TrainingDiverged.
 
-    With several processes (`jax.distributed.initialize` first), every process runs this
-    with the same config and `workdir` (a folder they all see); each builds the same
-    global batches and feeds its devices' rows, process 0 writes the header and the log,
-    and stops and time-based saves are agreed on at every step.
+    With several processes (`distributed.initialize` first), every process runs this
+    with the same config and `workdir` (a folder they all see); each samples only its
+    devices' rows of every batch (`data.batch_shards`, by default the process count: the
+    run equals a one-process run with the same value), the gradients are averaged over
+    every device by the jitted step, process 0 writes the header and the log, orbax saves
+    from every process together, and stops and time-based saves are agreed on at every
+    step.
 
     Raises:
       RunFolderBusy: another live process trains in `workdir` (its lock, see
@@ -387,16 +352,23 @@ def _train(config: Config, workdir: str | os.PathLike, *, resume: bool, progress
     if has_checkpoint and not resume:
         raise ConfigError(f"{paths['root']} already holds checkpoints: pass --resume to "
                           f"continue it, or choose another --workdir")
+    saved = None
     if resume and paths["config"].is_file():
         saved = checkpoints.read_run_config(workdir)
         if not same_parameters(saved.model, config.model):
             raise ConfigError(f"--resume: the model in {paths['config']} differs from this "
                               f"config; resume with the same config")
+    if d.batch_shards == 0:  # the process count, or what the run being resumed used
+        shards = (saved.data.batch_shards if saved is not None and saved.data.batch_shards
+                  else math.gcd(jax.process_count(), t.batch_size))
+        config = dataclasses.replace(config, data=dataclasses.replace(d, batch_shards=shards))
+        d = config.data
 
     mesh = data_mesh()
     if t.batch_size % mesh.size:
         raise ConfigError(f"train.batch_size {t.batch_size} must be divisible by the "
                           f"{mesh.size} devices")
+    rows = distributed.mesh_rows(batch_sharding(mesh), t.batch_size)
     rng = jax.random.key(t.seed)
     state = create_train_state(config, rng, total_steps=total_steps)
     if t.init_from and not has_checkpoint:
@@ -439,7 +411,7 @@ def _train(config: Config, workdir: str | os.PathLike, *, resume: bool, progress
         below saves), or save "last" when train.checkpoint_every_minutes have passed."""
         due = step != last_saved["step"] and checkpoint_due(
             time.monotonic(), last_saved["time"], t.checkpoint_every_minutes)
-        signum, due = agree_across_processes([stop.signum or 0, due])
+        signum, due = distributed.agree_max([stop.signum or 0, due])
         if signum:
             stop.signum = int(signum)
             raise KeyboardInterrupt
@@ -459,10 +431,12 @@ def _train(config: Config, workdir: str | os.PathLike, *, resume: bool, progress
         while epoch < t.epochs and step < total_steps:
             batches = TrainBatches(samplers, patches_per_shape=d.patches_per_shape,
                                    batch_size=t.batch_size, seed=t.seed, epoch=epoch,
-                                   start_batch=meta["next_batch"])
+                                   start_batch=meta["next_batch"], shards=d.batch_shards,
+                                   rows=rows)
             with prefetch((device_batch(b) for b in batches), size=d.prefetch) as stream:
                 for i, batch in enumerate(stream, start=meta["next_batch"]):
-                    state, metrics = step_fn(state, to_global(batch, in_sharding))
+                    state, metrics = step_fn(state, distributed.to_global(batch, in_sharding,
+                                                              t.batch_size))
                     step += 1
                     interval_steps += 1
                     meta = dict(meta, next_batch=i + 1)
@@ -495,7 +469,7 @@ def _train(config: Config, workdir: str | os.PathLike, *, resume: bool, progress
                 meta = _end_of_epoch(config, state, val_clouds, meta, epoch, step,
                                      best_mgr, save, paths, start_time)
                 save(last_mgr, state, meta)
-                if meta["val_history"]:
+                if meta["val_history"] and distributed.is_main():
                     val = meta["val_history"][-1]["val_rmse"]
                     bar.write(f"epoch {epoch} (step {step}): validation RMSE {val:.2f} deg")
                 if not finished:
@@ -505,8 +479,9 @@ def _train(config: Config, workdir: str | os.PathLike, *, resume: bool, progress
             raise
         signum = stop.signum or signal.SIGINT  # or a KeyboardInterrupt from elsewhere
         if last_saved["step"] != step:
-            bar.write(f"{signal.Signals(signum).name} at step {step}: saving a checkpoint "
-                      f"to {paths['last']}")
+            if distributed.is_main():
+                bar.write(f"{signal.Signals(signum).name} at step {step}: saving a "
+                          f"checkpoint to {paths['last']}")
             save(last_mgr, state, meta)
         raise Interrupted(signum, step, paths["last"]) from None
     finally:
@@ -528,24 +503,13 @@ def _flush(pending, step, epoch, interval_start, interval_steps, batch_size) -> 
     return record
 
 
-def _from_process_0(value: float) -> float:
-    """Process 0's `value` on every process (bit-exact; itself with one process): a
-    decision taken on it, such as saving the best checkpoint, is then the same everywhere
-    even if the processes' own computations differ in the last bit."""
-    if jax.process_count() == 1:
-        return value
-    bits = np.array([value], np.float64).view(np.int32)  # float64 travels as two int32
-    return float(np.asarray(multihost_utils.broadcast_one_to_all(bits), np.int32)
-                 .view(np.float64)[0])
-
-
 def _end_of_epoch(config, state, val_clouds, meta, epoch, step, best_mgr, save, paths,
                   start_time) -> dict[str, Any]:
     """Validation RMSE, the best checkpoint, and an epoch line in the metrics log."""
     if not val_clouds:
         return meta
     model = Model(config, jax.device_get(state.variables))
-    val = _from_process_0(
+    val = distributed.broadcast_float(
         validation_rmse(model, val_clouds, points_per_cloud=config.data.val_points_per_cloud))
     history = [*meta["val_history"], {"epochs_completed": epoch, "step": step, "val_rmse": val}]
     best = meta["best_val_rmse"]

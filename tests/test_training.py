@@ -53,7 +53,8 @@ def test_single_scale_run_end_to_end(tiny_data, tmp_path):
     final = jax.device_get(summary["final_state"].variables)
     chex.assert_trees_all_equal(restored.variables, final)
     saved = config_lib.load_json(tmp_path / "run" / "config.json")
-    assert saved == training.validate(tiny_config(tiny_data))
+    # data.batch_shards=0 (auto) is saved resolved: the process count, 1 here.
+    assert saved == training.validate(tiny_config(tiny_data, **{"data.batch_shards": 1}))
 
 
 def test_multiscale_from_single_scale_runs(tiny_data, tmp_path):

@@ -50,6 +50,12 @@ def epoch_center_indices(cloud_sizes: Sequence[int], *, patches_per_shape: int, 
     return shape_ids_a[perm], centres_a[perm]
 
 
+def _rows_of(batch: PatchBatch, rows: slice) -> PatchBatch:
+    """The given rows of every field of a host batch (None fields stay None)."""
+    return PatchBatch(**{f.name: None if getattr(batch, f.name) is None
+                         else getattr(batch, f.name)[rows] for f in dataclasses.fields(batch)})
+
+
 def _concat_batch(parts: list[tuple[np.ndarray, PatchBatch]], size: int) -> PatchBatch:
     """Scatters per-shape sub-batches (positions, batch) back into one batch of ``size``."""
     fields = {}
@@ -73,6 +79,11 @@ class TrainBatches:
     so ``start_batch=j`` yields exactly the batches j, j+1, ... of a run from 0 without
     sampling the skipped ones. The last partial batch is dropped.
 
+    Several processes: with ``shards=G`` each batch is cut into G equal row shards, shard
+    j drawn from its own generator ``(seed, epoch, b, j)``, and ``rows=(start, stop)``
+    yields those rows only, sampling only the shards they touch: G processes taking one
+    shard each together feed exactly the batches one process makes with ``shards=G``.
+
     Args:
       samplers: one :class:`PatchSampler` per shape, all with the same scales count and
         K, and all with or all without normals.
@@ -81,12 +92,16 @@ class TrainBatches:
       seed: non-negative run seed.
       epoch: non-negative epoch number.
       start_batch: the first batch to yield (resuming mid-epoch).
+      shards: G >= 1, a divisor of B: generators per batch (1: one, as before shards).
+      rows: (start, stop), the rows of each batch to yield (default: all B).
     Yields:
-      :class:`PatchBatch` of exactly B patches; ``shape_ids`` index ``samplers``.
+      :class:`PatchBatch` of exactly ``stop - start`` (default B) patches; ``shape_ids``
+      index ``samplers``.
     """
 
     def __init__(self, samplers: Sequence[PatchSampler], *, patches_per_shape: int,
-                 batch_size: int, seed: int, epoch: int, start_batch: int = 0):
+                 batch_size: int, seed: int, epoch: int, start_batch: int = 0,
+                 shards: int = 1, rows: tuple[int, int] | None = None):
         self.samplers = list(samplers)
         if not self.samplers:
             raise InputError("TrainBatches needs at least one sampler")
@@ -104,6 +119,14 @@ class TrainBatches:
         if not 0 <= start_batch <= self.num_batches:
             raise InputError(f"start_batch {start_batch} outside [0, {self.num_batches}]")
         self.start_batch = int(start_batch)
+        if shards < 1 or batch_size % shards:
+            raise InputError(f"shards must be a divisor of batch_size {batch_size}, got "
+                             f"{shards}")
+        self.shards = int(shards)
+        rows = (0, self.batch_size) if rows is None else (int(rows[0]), int(rows[1]))
+        if not 0 <= rows[0] < rows[1] <= self.batch_size:
+            raise InputError(f"rows {rows} outside [0, {self.batch_size}] or empty")
+        self.rows = rows
 
     @property
     def num_batches(self) -> int:
@@ -122,15 +145,26 @@ class TrainBatches:
         """
         if not 0 <= b < self.num_batches:
             raise InputError(f"batch {b} outside [0, {self.num_batches})")
-        sl = slice(b * self.batch_size, (b + 1) * self.batch_size)
-        sids, cids = self.shape_ids[sl], self.center_indices[sl]
-        rng = np.random.default_rng(_epoch_seed(self.seed, self.epoch, 1, b))
+        width = self.batch_size // self.shards
+        start, stop = self.rows
+        first, last = start // width, -(-stop // width)
         parts = []
-        for sid in np.unique(sids):
-            pos = np.flatnonzero(sids == sid)
-            part = self.samplers[sid].sample(cids[pos], rng)
-            parts.append((pos, part.replace(shape_ids=np.full(pos.size, sid, np.int32))))
-        return _concat_batch(parts, self.batch_size)
+        for j in range(first, last):
+            key = (1, b) if self.shards == 1 else (2, b, j)
+            offset = b * self.batch_size + j * width
+            sids = self.shape_ids[offset:offset + width]
+            cids = self.center_indices[offset:offset + width]
+            rng = np.random.default_rng(_epoch_seed(self.seed, self.epoch, *key))
+            for sid in np.unique(sids):
+                pos = np.flatnonzero(sids == sid)
+                part = self.samplers[sid].sample(cids[pos], rng)
+                parts.append((pos + (j - first) * width,
+                              part.replace(shape_ids=np.full(pos.size, sid, np.int32))))
+        batch = _concat_batch(parts, (last - first) * width)
+        cut = slice(start - first * width, stop - first * width)
+        if (cut.start, cut.stop) == (0, (last - first) * width):
+            return batch
+        return _rows_of(batch, cut)
 
     def __iter__(self) -> Iterator[PatchBatch]:
         for b in range(self.start_batch, self.num_batches):
