@@ -11,6 +11,7 @@ checkpoints follows the steps that end an epoch (`Schedule.validation_due`).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -27,7 +28,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from jaxnormals import checkpoints, nets
+from jaxnormals import checkpoints, distributed, nets
 from jaxnormals.checkpoints import RunPaths
 from jaxnormals.config import Config, same_network, same_parameters, validate
 from jaxnormals.datasets import pcpnet
@@ -142,10 +143,12 @@ def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bo
     or SIGTERM stops at the next step boundary with a checkpoint saved and raises
     `Interrupted`. A non-finite loss stops with TrainingDiverged.
 
-    With several processes (`jax.distributed.initialize` first), every process runs this
-    with the same config and `workdir` (a folder they all see); each builds the same
-    global batches and feeds its devices' rows, process 0 writes the header and the log,
-    and stops and time-based saves are agreed on at every step.
+    With several processes (`distributed.initialize` first), every process runs this
+    with the same config and `workdir` (a folder they all see); each samples only its
+    devices' rows of every batch (`data.batch_shards`, by default the process count: the
+    run equals a one-process run with the same value), the gradients are averaged over
+    every device by the jitted step, process 0 writes the header and the log, orbax saves
+    from every process together, and stops and time-based saves are agreed on at every step.
 
     Returns:
       {"workdir", "steps", "epochs" (completed), "wall_s", "val_rmse" (the newest, or
@@ -164,10 +167,11 @@ def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bo
 
 
 def train_batches(samplers: Sequence[PatchSampler], config: Config, schedule: Schedule, *,
-                  start_step: int) -> Iterator[PatchBatch]:
+                  start_step: int, rows: tuple[int, int] | None = None) -> Iterator[PatchBatch]:
     """The device fields (`device_batch`) of the run's batches from step `start_step` on,
     epoch after epoch up to `schedule.total_steps`: batch i of the result is the one an
-    uninterrupted run takes at step ``start_step + i + 1``."""
+    uninterrupted run takes at step ``start_step + i + 1``; only its `rows` (this process's,
+    `distributed.mesh_rows`) when given."""
     t, d = config.train, config.data
     first = schedule.epochs_completed(start_step)
 
@@ -176,7 +180,7 @@ def train_batches(samplers: Sequence[PatchSampler], config: Config, schedule: Sc
             start = start_step - epoch * schedule.steps_per_epoch if epoch == first else 0
             yield from TrainBatches(samplers, patches_per_shape=d.patches_per_shape,
                                     batch_size=t.batch_size, seed=t.seed, epoch=epoch,
-                                    start_batch=start)
+                                    start_batch=start, shards=d.batch_shards, rows=rows)
 
     count = max(schedule.total_steps - start_step, 0)
     return (device_batch(b) for b in itertools.islice(batches(), count))
@@ -196,11 +200,17 @@ def _train(config: Config, paths: RunPaths, *, resume: bool, progress: bool,
     if has_checkpoint and not resume:
         raise ConfigError(f"{paths.root} already holds checkpoints: pass --resume to "
                           f"continue it, or choose another --workdir")
+    saved = None
     if resume and paths.config.is_file():
         saved = checkpoints.read_run_config(paths.root)
         if not same_parameters(saved.model, config.model):
             raise ConfigError(f"--resume: the model in {paths.config} differs from this "
                               f"config; resume with the same config")
+    if d.batch_shards == 0:  # the process count, or what the run being resumed used
+        shards = (saved.data.batch_shards if saved is not None and saved.data.batch_shards
+                  else math.gcd(jax.process_count(), t.batch_size))
+        config = dataclasses.replace(config, data=dataclasses.replace(d, batch_shards=shards))
+        d = config.data
 
     mesh = data_mesh()
     if t.batch_size % mesh.size:
@@ -230,6 +240,7 @@ def _train(config: Config, paths: RunPaths, *, resume: bool, progress: bool,
     state = jax.device_put(state, NamedSharding(mesh, PartitionSpec()))
     step_fn = make_train_step(config, total_steps=schedule.total_steps, mesh=mesh)
     in_sharding = batch_sharding(mesh)
+    rows = distributed.mesh_rows(in_sharding, t.batch_size)
 
     start_time = time.time()
     bar = tqdm(total=schedule.total_steps, initial=loop.step, unit="step",
@@ -241,7 +252,7 @@ def _train(config: Config, paths: RunPaths, *, resume: bool, progress: bool,
         """The pending validation, "best" if it improved, "last", and a stop or not."""
         loop = _validate(config, state, val_clouds, loop, schedule, saver, paths, start_time)
         saver.save(state, loop)
-        if loop.val_rmse is not None:
+        if loop.val_rmse is not None and distributed.is_main():
             bar.write(f"epoch {schedule.epochs_completed(loop.step)} (step {loop.step}): "
                       f"validation RMSE {loop.val_rmse:.2f} deg")
         if not schedule.finished(loop.step):
@@ -252,11 +263,11 @@ def _train(config: Config, paths: RunPaths, *, resume: bool, progress: bool,
     try:
         if loop.validation_pending:  # saved between an epoch's last step and its validation
             loop = validate_and_save(state, loop)
-        with prefetch(train_batches(samplers, config, schedule, start_step=loop.step),
-                      size=d.prefetch) as stream:
+        with prefetch(train_batches(samplers, config, schedule, start_step=loop.step,
+                                    rows=rows), size=d.prefetch) as stream:
             steps = range(loop.step + 1, schedule.total_steps + 1)
             for step, batch in zip(steps, stream, strict=True):
-                state, metrics = step_fn(state, to_global(batch, in_sharding))
+                state, metrics = step_fn(state, to_global(batch, in_sharding, t.batch_size))
                 loop = loop.after_step(step, schedule)
                 interval.add(metrics)
                 if step % t.log_every_steps == 0 or schedule.finished(step):
@@ -282,8 +293,9 @@ def _train(config: Config, paths: RunPaths, *, resume: bool, progress: bool,
             raise
         signum = stop.signum or signal.SIGINT  # or a KeyboardInterrupt from elsewhere
         if saver.saved_step != loop.step:
-            bar.write(f"{signal.Signals(signum).name} at step {loop.step}: saving a "
-                      f"checkpoint to {paths.last}")
+            if distributed.is_main():
+                bar.write(f"{signal.Signals(signum).name} at step {loop.step}: saving a "
+                          f"checkpoint to {paths.last}")
             saver.save(state, loop)
         raise Interrupted(signum, loop.step, paths.last) from None
     finally:

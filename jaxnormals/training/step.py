@@ -7,23 +7,23 @@ host batches moved to the devices.
 The step is one pure function, jitted once with the state donated; data parallelism is
 `jit` with shardings over a 1-D device mesh (batch split on the "data" axis, parameters
 replicated), so the same code runs on one CPU, on N devices, on a GPU, and across processes
-started with `jax.distributed.initialize` (each process feeds the rows of its devices).
+started with `distributed.initialize` (each process samples and feeds only the rows of its
+devices, `TrainBatches(rows=...)`; the step's gradient mean spans every process).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxnormals import nets
 from jaxnormals.config import Config
+from jaxnormals.distributed import batch_sharding, data_mesh, to_global  # noqa: F401 (re-exported)
 from jaxnormals.losses import multitask_loss
 from jaxnormals.sampling import PatchBatch
 
@@ -79,27 +79,6 @@ def device_batch(batch: PatchBatch) -> PatchBatch:
                       plane_labels=batch.plane_labels)
 
 
-def data_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
-    """A 1-D mesh with axis "data" over the given devices (default: every device of every
-    process; on one host, its local devices)."""
-    devices = list(jax.devices() if devices is None else devices)
-    return Mesh(np.array(devices), ("data",))
-
-
-def to_global(batch: PatchBatch, sharding: NamedSharding) -> PatchBatch:
-    """Moves a host batch to the devices, split on the batch axis.
-
-    Every process builds the same global batch (same seed); with several processes each
-    contributes the rows of its own devices.
-    """
-    if jax.process_count() == 1:
-        return jax.device_put(batch, sharding)
-    rows = slice(*(len(batch.patches) * np.array([jax.process_index(), jax.process_index() + 1])
-                   // jax.process_count()))
-    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, x[rows]),
-                        batch)
-
-
 def train_step_fn(config: Config, *, total_steps: int = 1):
     """The pure (un-jitted) step ``(state, batch) -> (state, metrics)``.
 
@@ -141,9 +120,3 @@ def make_train_step(config: Config, *, total_steps: int = 1, mesh: Mesh | None =
     replicated = NamedSharding(mesh, PartitionSpec())
     return jax.jit(step, donate_argnums=0, in_shardings=(replicated, batch_sharding(mesh)),
                    out_shardings=(replicated, replicated))
-
-
-def batch_sharding(mesh: Mesh) -> NamedSharding:
-    """Leading (batch) axis split over the mesh's "data" axis."""
-    return NamedSharding(mesh, PartitionSpec("data"))
-

@@ -12,15 +12,12 @@ from __future__ import annotations
 import signal
 import threading
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import jax
-import numpy as np
-from jax.experimental import multihost_utils
 
-from jaxnormals import checkpoints
+from jaxnormals import checkpoints, distributed
 from jaxnormals.checkpoints import RunPaths
 from jaxnormals.training.progress import LoopState, Schedule
 
@@ -101,31 +98,9 @@ def checkpoint_due(now_s: float, saved_s: float, every_minutes: float) -> bool:
     return every_minutes > 0 and now_s - saved_s >= 60.0 * every_minutes
 
 
-def agree_across_processes(values: Sequence[float]) -> np.ndarray:
-    """The element-wise maximum of `values` over every process (one small all-gather);
-    `values` themselves when there is one process. Lets every process of a run take the
-    same decision (stop, save) at the same step.
-
-    Args:
-      values: (V,) numbers, exactly representable in float32 (flags, signal numbers).
-    Returns:
-      (V,) float32.
-    """
-    values = np.asarray(values, np.float32)
-    if jax.process_count() == 1:
-        return values
-    return np.asarray(multihost_utils.process_allgather(values)).max(axis=0)
-
-
-def from_process_0(value: float) -> float:
-    """Process 0's `value` on every process (bit-exact; itself with one process): a
-    decision taken on it, such as saving the best checkpoint, is then the same everywhere
-    even if the processes' own computations differ in the last bit."""
-    if jax.process_count() == 1:
-        return value
-    bits = np.array([value], np.float64).view(np.int32)  # float64 travels as two int32
-    return float(np.asarray(multihost_utils.broadcast_one_to_all(bits), np.int32)
-                 .view(np.float64)[0])
+# Every process of a run takes the same decisions (stop, save, best) through these.
+agree_across_processes = distributed.agree_max
+from_process_0 = distributed.broadcast_float
 
 
 class Checkpointer:
