@@ -166,6 +166,12 @@ def train_and_evaluate(config: Config, workdir: str | os.PathLike, *, resume: bo
         return _train(config, paths, resume=resume, progress=progress, stop=stop)
 
 
+def batch_shards(config: Config) -> int:
+    """`data.batch_shards` resolved: its value, or for 0 this run's process count (a divisor
+    of the batch size)."""
+    return config.data.batch_shards or math.gcd(jax.process_count(), config.train.batch_size)
+
+
 def train_batches(samplers: Sequence[PatchSampler], config: Config, schedule: Schedule, *,
                   start_step: int, rows: tuple[int, int] | None = None) -> Iterator[PatchBatch]:
     """The device fields (`device_batch`) of the run's batches from step `start_step` on,
@@ -180,7 +186,8 @@ def train_batches(samplers: Sequence[PatchSampler], config: Config, schedule: Sc
             start = start_step - epoch * schedule.steps_per_epoch if epoch == first else 0
             yield from TrainBatches(samplers, patches_per_shape=d.patches_per_shape,
                                     batch_size=t.batch_size, seed=t.seed, epoch=epoch,
-                                    start_batch=start, shards=d.batch_shards, rows=rows)
+                                    start_batch=start, shards=batch_shards(config),
+                                    rows=rows)
 
     count = max(schedule.total_steps - start_step, 0)
     return (device_batch(b) for b in itertools.islice(batches(), count))
@@ -208,7 +215,7 @@ def _train(config: Config, paths: RunPaths, *, resume: bool, progress: bool,
                               f"config; resume with the same config")
     if d.batch_shards == 0:  # the process count, or what the run being resumed used
         shards = (saved.data.batch_shards if saved is not None and saved.data.batch_shards
-                  else math.gcd(jax.process_count(), t.batch_size))
+                  else batch_shards(config))
         config = dataclasses.replace(config, data=dataclasses.replace(d, batch_shards=shards))
         d = config.data
 
