@@ -13,7 +13,8 @@ from scipy.spatial import ConvexHull
 
 from jaxnormals.datasets import builtin, pcpnet, shapes
 from jaxnormals.datasets.__main__ import main as cli_main
-from jaxnormals.datasets.meshes import convert_meshes, crop_mesh, load_mesh, merge_datasets
+from jaxnormals.datasets.merge import merge_datasets
+from jaxnormals.datasets.meshes import convert_meshes, crop_mesh, load_mesh
 from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.io import read_pcpnet_cloud, read_shape_list
 

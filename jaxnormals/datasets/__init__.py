@@ -1,8 +1,9 @@
 """Datasets in the PCPNet layout: the benchmark's conventions, the built-in analytic-shape
-benchmark, and the mesh converter."""
+benchmark, the mesh converter and merging."""
 
 from jaxnormals.datasets.builtin import MARKER, default_root, ensure_builtin, generate_builtin
-from jaxnormals.datasets.meshes import DEFAULT_MESH_SPLIT, convert_meshes, load_mesh, merge_datasets
+from jaxnormals.datasets.merge import merge_datasets
+from jaxnormals.datasets.meshes import DEFAULT_MESH_SPLIT, convert_meshes, load_mesh
 from jaxnormals.datasets.pcpnet import (
     CATEGORY_SUFFIXES,
     DENSITY_SUFFIXES,

@@ -1,4 +1,4 @@
-"""Turning triangle meshes (obj/ply/off/stl) into a PCPNet-layout dataset, and merging datasets.
+"""Turning triangle meshes (obj/ply/off/stl) into a PCPNet-layout dataset, and stray points.
 
 Each mesh is normalised into a unit bounding box and sampled uniformly by area
 (``trimesh.sample.sample_surface``); the ground-truth normals are the sampled faces' normals.
@@ -8,7 +8,6 @@ The noise and density variants and the list files are those of the built-in data
 from __future__ import annotations
 
 import os
-import shutil
 import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -18,7 +17,8 @@ import trimesh
 from tqdm import tqdm
 
 from jaxnormals.datasets import pcpnet
-from jaxnormals.datasets.builtin import MARKER, write_lists, write_marker, write_variants
+from jaxnormals.datasets.builtin import write_lists, write_marker, write_variants
+from jaxnormals.datasets.merge import list_files
 from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.io import (
     PointCloud,
@@ -210,69 +210,11 @@ def add_strays(source: str | os.PathLike, out_dir: str | os.PathLike, *, count: 
             [cloud.normals, np.tile(np.float32([0, 0, 1]), (count, 1))])
         write_pcpnet_cloud(out, PointCloud(name, np.concatenate([pts, far]).astype(np.float32),
                                            normals, None, cloud.pidx))
-    for lst in _list_files():
+    for lst in list_files():
         if (source / lst).is_file():
             kept = [n for n in read_shape_list(source / lst, allow_empty=True) if n in names]
             if kept:
                 write_shape_list(out / lst, kept)
     write_marker(out, {"kind": "strays", "source": str(source.resolve()), "count": count,
                        "seed": seed})
-    return out
-
-
-def _list_files() -> list[str]:
-    return [pcpnet.TRAINING_LIST, pcpnet.VALIDATION_LIST,
-            *(f for _, f in pcpnet.TEST_CATEGORIES), pcpnet.TEST_ALL_LIST]
-
-
-def merge_datasets(out_dir: str | os.PathLike, *sources: str | os.PathLike,
-                   link: bool = True) -> Path:
-    """Combines PCPNet-layout folders into one: list files are concatenated (in source order,
-    duplicates dropped) and each listed cloud's files are symlinked (or copied) into `out_dir`.
-
-    Args:
-      out_dir: destination folder (created).
-      *sources: dataset folders.
-      link: symlink the cloud files (default); copy them when False.
-
-    Returns:
-      The output folder.
-
-    Raises:
-      InputError: a source's list names a missing cloud, or two sources hold different clouds
-        of the same name.
-    """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    merged: dict[str, list[str]] = {f: [] for f in _list_files()}
-    origin: dict[str, Path] = {}
-    for source in map(Path, sources):
-        for list_file in merged:
-            path = source / list_file
-            if not path.is_file():
-                continue
-            for name in read_shape_list(path, check_exists=True, allow_empty=True):
-                if name in origin and origin[name] != source.resolve():
-                    raise InputError(f"cloud {name!r} exists in both {origin[name]} and "
-                                     f"{source}", path=path)
-                if name not in origin:
-                    origin[name] = source.resolve()
-                    for ext in (".xyz", ".normals", ".curv", ".pidx"):
-                        src = source / (name + ext)
-                        if not src.is_file():
-                            continue
-                        dst = out / (name + ext)
-                        if dst.is_symlink() or dst.exists():
-                            dst.unlink()
-                        if link:
-                            dst.symlink_to(src.resolve())
-                        else:
-                            shutil.copyfile(src, dst)
-                if name not in merged[list_file]:
-                    merged[list_file].append(name)
-    for list_file, names in merged.items():
-        if names:
-            write_shape_list(out / list_file, names)
-    (out / MARKER).unlink(missing_ok=True)
-    write_marker(out, {"kind": "merged", "sources": [str(Path(s).resolve()) for s in sources]})
     return out
