@@ -6,15 +6,27 @@
 # Resumable: each step is skipped when its output is complete (a dataset folder with its
 # completion marker, a run folder with its final checkpoint), and an interrupted training
 # run continues with --resume. Stage 9 starts from the stage-8 weights of the bbox lineage
-# (jaxnormals/weights/bbox-v1, made by the earlier recipe in MODEL_CARD.md) and fine-tunes
-# them with knn patches on clouds at many densities and scene scale; stage 10 fine-tunes
-# stage 9 at 64 + 256 neighbours.
+# (BBOX, default the committed jaxnormals/weights/bbox-v1) and fine-tunes them with knn
+# patches on clouds at many densities and scene scale; stage 10 fine-tunes stage 9 at
+# 64 + 256 neighbours. The whole lineage from scratch:
+#
+#     FROM_SCRATCH=1 bash recipes/shipped.sh   # recipes/bbox-v1.sh first, stage 9 from its export
+#
+# SMOKE=1 runs every step on tiny data for 1 epoch (recipes/smoke.sh), outside the repository.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+D="python -m jaxnormals.datasets"
+TRAIN_SET=() TUNE_SET=()  # overrides after each step's own (recipes/smoke.sh's)
+[ -z "${SMOKE:-}" ] || source recipes/smoke.sh
 MESHES=${MESHES:-../shared/meshes/train}
 DATA=${DATA:-data}
 RUNS=${RUNS:-runs}
-D="python -m jaxnormals.datasets"
+SHIPPED=${SHIPPED:-jaxnormals/weights/default}  # where the shipped model is written
+BBOX=${BBOX:-jaxnormals/weights/bbox-v1}  # stage 9's starting weights
+if [ -n "${FROM_SCRATCH:-}" ]; then
+    BBOX=${BBOX_EXPORT:-$RUNS/bbox-v1-export}
+    MESHES=$MESHES DATA=$DATA RUNS=$RUNS BBOX_EXPORT=$BBOX bash recipes/bbox-v1.sh
+fi
 
 done_dataset() { [ -f "$1/.jaxnormals-dataset.json" ]; }
 
@@ -46,10 +58,10 @@ train() {  # train RUN ARGS...: runs, resumes, or skips a finished run
     local resume=()
     [ -d "$RUNS/$run/checkpoints/last" ] && resume=(--resume)
     python train.py --config configs/cpu.py --scales 0.03,0.04 --data $DATA/varied \
-        --workdir "$RUNS/$run" "${resume[@]}" "$@"
+        --workdir "$RUNS/$run" "${resume[@]}" "$@" "${TRAIN_SET[@]}"
     touch "$RUNS/$run/finished"
 }
-train knn1 --init-from jaxnormals/weights/bbox-v1 --set model.neighbourhood=knn \
+train knn1 --init-from "$BBOX" --set model.neighbourhood=knn \
     --set model.num_points=256 --set train.normal_loss=squared --set train.learning_rate=3e-4 \
     --set train.epochs=6 --set data.patches_per_shape=100
 
@@ -61,7 +73,7 @@ train knn2 --init-from $RUNS/knn1 --set model.neighbourhood=knn --set model.neig
     --set train.epochs=5 --set data.patches_per_shape=100
 
 # 4. The fast path's threshold, chosen on the validation clouds, written with the weights.
-THRESHOLD=$(python bench/tune_fast_path.py --ckpt $RUNS/knn2 --data $DATA/varied \
+THRESHOLD=$(python bench/tune_fast_path.py --ckpt $RUNS/knn2 --data $DATA/varied "${TUNE_SET[@]}" \
     | tail -1 | python -c "import json, sys; print(json.load(sys.stdin)['chosen_threshold'])")
-jaxnormals export $RUNS/knn2 -o jaxnormals/weights/default --set inference.fast_variation=$THRESHOLD
-echo "shipped: jaxnormals/weights/default (fast path threshold $THRESHOLD)"
+jaxnormals export $RUNS/knn2 -o "$SHIPPED" --set inference.fast_variation=$THRESHOLD
+echo "shipped: $SHIPPED (fast path threshold $THRESHOLD)"
