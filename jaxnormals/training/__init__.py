@@ -18,6 +18,7 @@ Modules, one job each:
   global steps, validation, the metrics log.
 """
 
+from jaxnormals import distributed
 from jaxnormals.config import validate  # noqa: F401 - kept importable from here
 from jaxnormals.training.loop import (
     TrainingDiverged,
@@ -44,15 +45,16 @@ from jaxnormals.training.stopping import (
     Checkpointer,
     Interrupted,
     StopSignals,
-    agree_across_processes,
     checkpoint_due,
-    from_process_0,
 )
+
+# The name this module gave the cross-process agreement before it moved to `distributed`.
+agree_across_processes = distributed.agree_max
 
 __all__ = [
     "Checkpointer", "Interrupted", "LoopState", "Schedule", "StopSignals", "TrainState",
     "TrainingDiverged", "Validation", "agree_across_processes", "batch_sharding",
-    "checkpoint_due", "create_train_state", "data_mesh", "device_batch", "from_process_0",
+    "checkpoint_due", "create_train_state", "data_mesh", "device_batch",
     "make_optimizer", "make_samplers", "make_train_step", "resolve_data_dir", "to_global",
     "train_and_evaluate", "train_batches", "train_step_fn", "validation_rmse",
 ]

@@ -46,7 +46,7 @@ from jaxnormals.training.step import (
     make_train_step,
     to_global,
 )
-from jaxnormals.training.stopping import Checkpointer, Interrupted, StopSignals, from_process_0
+from jaxnormals.training.stopping import Checkpointer, Interrupted, StopSignals
 
 
 class TrainingDiverged(JaxNormalsError):
@@ -345,7 +345,7 @@ def _validate(config: Config, state: TrainState, val_clouds, loop: LoopState,
     if not val_clouds:
         return loop.validated(None, schedule)
     model = Model(config, jax.device_get(state.variables))
-    val = from_process_0(
+    val = distributed.broadcast_float(
         validation_rmse(model, val_clouds, points_per_cloud=config.data.val_points_per_cloud))
     improved = loop.improves(val)
     loop = loop.validated(val, schedule)

@@ -98,11 +98,6 @@ def checkpoint_due(now_s: float, saved_s: float, every_minutes: float) -> bool:
     return every_minutes > 0 and now_s - saved_s >= 60.0 * every_minutes
 
 
-# Every process of a run takes the same decisions (stop, save, best) through these.
-agree_across_processes = distributed.agree_max
-from_process_0 = distributed.broadcast_float
-
-
 class Checkpointer:
     """The run's "last" checkpoints (the newest two kept) and its "best" one, and when
     "last" was saved.
@@ -143,10 +138,10 @@ class Checkpointer:
     def at_step_boundary(self, state: Any, loop: LoopState, stop: StopSignals) -> None:
         """Between two steps: raise KeyboardInterrupt on a pending signal (the loop then
         saves and raises `Interrupted`), or save "last" when train.checkpoint_every_minutes
-        have passed. Every process takes the same decision (`agree_across_processes`)."""
+        have passed. Every process takes the same decision (`distributed.agree_max`)."""
         due = loop.step != self.saved_step and checkpoint_due(
             time.monotonic(), self.saved_time, self.every_minutes)
-        signum, due = agree_across_processes([stop.signum or 0, due])
+        signum, due = distributed.agree_max([stop.signum or 0, due])
         if signum:
             stop.signum = int(signum)
             raise KeyboardInterrupt
