@@ -5,11 +5,13 @@
 
 `evaluate.py` scores the network at every evaluated point; this script takes those per-point
 errors (``per_cloud/<method>/<cloud>.npz``) and replaces them by the PCA error wherever the
-fast path would have answered (16-point surface variation below the model's threshold), which
-is exactly the default `predict` output since knn patches do not depend on which points go
-to the network. Prints, per category, the mean over clouds of the per-cloud angle RMSE of
-the network and of the default (fast path on), the share of points on the fast path, and the
-Average's relative change as one JSON line.
+fast path would have answered (`inference.classical_tiers` with the model's tiers: the
+16-point and the wide neighbourhood's surface variation below their thresholds), which is
+exactly the default `predict` output since knn patches do not depend on which points go to
+the network. ``--wide-variation 0`` scores the small tier alone. Prints, per category, the
+mean over clouds of the per-cloud angle RMSE of the network and of the default (fast path
+on), the share of points on the fast path, and the Average's relative change as one JSON
+line.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxnormals import baselines, io, predict
+from jaxnormals import inference, io, predict
 from jaxnormals.evaluation import read_categories
 
 
@@ -31,22 +33,24 @@ def main() -> None:
     p.add_argument("--testset", default="testset_all.txt")
     p.add_argument("--method", default="jaxnormals_shipped",
                    help="the per_cloud folder of the model (default: the shipped model's)")
-    p.add_argument("--ckpt", default="default", help="the model whose threshold is used")
+    p.add_argument("--ckpt", default="default", help="the model whose thresholds are used")
+    p.add_argument("--wide-variation", type=float, default=None,
+                   help="the wide tier's threshold instead of the model's (0 = off)")
     args = p.parse_args()
-    inference = predict.resolve_model(None if args.ckpt == "default" else args.ckpt
-                                      ).config.inference
+    config = predict.resolve_model(None if args.ckpt == "default" else args.ckpt).config
     names = io.read_shape_list(args.data / args.testset)
     rows = {}
     for name in names:
         record = np.load(args.results / "per_cloud" / args.method / f"{name}.npz")
         query, network = record["query_indices"], record["errors_deg"].astype(np.float64)
         cloud = io.read_pcpnet_cloud(args.data, name)
-        normals, variation = baselines.pca_with_variation(cloud.points, query,
-                                                          k=inference.fast_neighbours)
+        tiers = inference.fast_path_tiers(config.inference, len(cloud.points),
+                                          wide_variation=args.wide_variation)
+        normals = np.zeros((query.size, 3), np.float32)
+        flat, _ = inference.classical_tiers(cloud.points, query, tiers, normals)
         truth = cloud.normals[query].astype(np.float64)
         cos = np.abs(np.sum(normals * truth, 1)) / np.linalg.norm(truth, axis=1)
         pca = np.degrees(np.arccos(np.clip(cos, 0, 1)))
-        flat = variation < inference.fast_variation
         fast = np.where(flat, pca, network)
         rows[name] = (np.sqrt(np.mean(network ** 2)), np.sqrt(np.mean(fast ** 2)), flat.mean())
     table = {}
@@ -56,7 +60,10 @@ def main() -> None:
         print(f"{category:10s} network {table[category][0]:6.2f}  default {table[category][1]:6.2f}"
               f"  fast share {table[category][2]:6.1%}")
     average = np.mean([v for v in table.values()], axis=0)
-    print(json.dumps({"results": str(args.results), "threshold": inference.fast_variation,
+    print(json.dumps({"results": str(args.results),
+                      "threshold": config.inference.fast_variation,
+                      "wide_variation": (config.inference.wide_variation if args.wide_variation
+                                         is None else args.wide_variation),
                       "network_average": round(float(average[0]), 3),
                       "default_average": round(float(average[1]), 3),
                       "change": round(float(average[1] / average[0] - 1), 4),

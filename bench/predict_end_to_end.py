@@ -45,6 +45,8 @@ def main() -> None:
     p.add_argument("--check", type=int, default=5000, help="points checked for accuracy")
     p.add_argument("--no-full", action="store_true", help="skip the full-network comparison")
     p.add_argument("--workdir", type=Path, default=None, help="keep the clouds here")
+    p.add_argument("--predict-args", default="",
+                   help="more arguments of the predict command, e.g. '--wide-variation 0'")
     args = p.parse_args()
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="jaxnormals-e2e-"))
@@ -62,6 +64,7 @@ def main() -> None:
                "--no-progress"]
     if args.ckpt != "default":
         command += ["--ckpt", args.ckpt]
+    command += args.predict_args.split()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
@@ -73,7 +76,8 @@ def main() -> None:
     check = rng.choice(args.points, size=min(args.check, args.points), replace=False)
     record = {
         "bench": "predict_end_to_end", "mesh": args.mesh.stem, "points": args.points,
-        "noise": args.noise, "ckpt": args.ckpt, "wall_s": round(wall, 1),
+        "noise": args.noise, "ckpt": args.ckpt, "predict_args": args.predict_args,
+        "wall_s": round(wall, 1),
         "points_per_s": round(args.points / wall),
         "peak_rss_mb": round(after.ru_maxrss / 1024),  # the largest child so far
         "user_s": round(after.ru_utime - before.ru_utime, 1),

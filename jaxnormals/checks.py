@@ -28,13 +28,15 @@ def check_int(value: Any, what: str, least: int, *, name: Name = None) -> int:
 
 
 def check_patch_overrides(*, radius: Any = None, neighbours: Any = None,
-                          fast_variation: Any = None, name: Name = None) -> None:
+                          fast_variation: Any = None, wide_variation: Any = None,
+                          name: Name = None) -> None:
     """Checks the user's overrides of a model's patches and fast path (None: not given).
 
     Args:
       radius: an absolute patch radius, a finite number > 0 (the cloud's units).
       neighbours: a neighbour count, an integer >= 3 (a plane needs 3 points).
-      fast_variation: the fast path's surface-variation threshold, in [0, 1/3].
+      fast_variation, wide_variation: the fast path's surface-variation thresholds (its
+        small and wide tiers), in [0, 1/3].
       name: the file or cloud name, for messages.
     Raises:
       InputError: the first value out of its range, named.
@@ -44,9 +46,9 @@ def check_patch_overrides(*, radius: Any = None, neighbours: Any = None,
         raise InputError(f"radius must be a finite number > 0, got {radius}", path=name)
     if neighbours is not None:
         check_int(neighbours, "neighbours", 3, name=name)
-    if fast_variation is not None and not 0 <= fast_variation <= 1 / 3:
-        raise InputError(f"fast_variation must be in [0, 1/3], got {fast_variation}",
-                         path=name)
+    for what, value in (("fast_variation", fast_variation), ("wide_variation", wide_variation)):
+        if value is not None and not 0 <= value <= 1 / 3:
+            raise InputError(f"{what} must be in [0, 1/3], got {value}", path=name)
 
 
 def check_cloud(points: Any, normals: Any = None, *, name: Name = None, extent: bool = True,

@@ -67,6 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the fast path's surface-variation threshold: PCA normals where a "
                         "16-point neighbourhood is flatter than T, the network elsewhere; 0 "
                         "runs the network everywhere (default: the model's)")
+    p.add_argument("--wide-variation", type=flags.finite_float, default=None, metavar="T",
+                   help="the fast path's wide tier: of the rest, PCA normals where a wide "
+                        "neighbourhood (the model's, 512 points) is flatter than T (noisy, "
+                        "dense scans); 0 turns it off (default: the model's)")
     p.add_argument("--columns", type=flags.column_names, default=None, metavar="NAME,...",
                    help="text/.npy inputs: the name of every column, e.g. x,y,z,r,g,b "
                         "(x,y,z required; nx,ny,nz mark normals). Default: a header line's "
@@ -128,6 +132,22 @@ def _export(args: argparse.Namespace) -> None:
     print(f"{out}: {'average of ' if len(models) > 1 else ''}{', '.join(args.runs)}")
 
 
+def _trained_patches(summary: dict) -> str:
+    """'knn 64, 256' for a knn model (its scales are not radii), else 'scales 0.01, 0.03'."""
+    if summary.get("neighbours"):
+        return "knn " + ", ".join(map(str, summary["neighbours"]))
+    return "scales " + ", ".join(map(str, summary["scales"]))
+
+
+def _tier_shares(hood: dict) -> str:
+    """' (16-point PCA 30.0%, 256-point PCA 15.1%)' for a fast path of two tiers, else ''."""
+    tiers = hood.get("fast_tiers", [])
+    if len(tiers) < 2:
+        return ""
+    return " (" + ", ".join(f"{k}-point PCA {share:.1%}" for (k, _), share in
+                            zip(tiers, hood["fast_shares"], strict=True)) + ")"
+
+
 def _predict(args: argparse.Namespace) -> None:
     from jaxnormals import distributed, predict  # imports JAX: only when needed
 
@@ -142,9 +162,9 @@ def _predict(args: argparse.Namespace) -> None:
             print(f"{summary['input']}: patches {hood['rule']} (median radius "
                   f"{', '.join(f'{r:.4g}' for r in hood['radii'])} in the cloud's units, "
                   f"{', '.join(map(str, hood['points']))} points); fast path on "
-                  f"{hood.get('fast_share', 0.0):.1%} of the points")
+                  f"{hood.get('fast_share', 0.0):.1%} of the points{_tier_shares(hood)}")
             print(f"{summary['output']}: {summary['points']} points, model "
-                  f"{summary['model']} (scales {', '.join(map(str, summary['scales']))}), "
+                  f"{summary['model']} ({_trained_patches(summary)}), "
                   f"{summary['seconds']:.1f} s, {summary['points_per_second']:.0f} points/s",
                   flush=True)
 
@@ -153,7 +173,8 @@ def _predict(args: argparse.Namespace) -> None:
         orient=args.orient, viewpoint=args.viewpoint, k=args.k, batch_size=args.batch_size,
         seed=args.seed, chunk_size=args.chunk_size, radius=args.radius,
         neighbours=args.neighbours, fast_variation=args.fast_variation,
-        progress=not (args.no_progress or args.quiet), report=report)
+        wide_variation=args.wide_variation, progress=not (args.no_progress or args.quiet),
+        report=report)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

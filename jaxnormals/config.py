@@ -182,6 +182,12 @@ class InferenceConfig:
     # everywhere.
     fast_variation: float = 0.0
     fast_neighbours: int = 16
+    # Its wide tier, for noisy dense clouds where every small neighbourhood looks rough: of the
+    # points the first test leaves, those whose wide_neighbours-point neighbourhood has a
+    # variation below wide_variation get that neighbourhood's PCA normal (noise averages out
+    # over many points). 0 = off; fast_variation = 0 turns both tiers off.
+    wide_variation: float = 0.0
+    wide_neighbours: int = 512
 
 
 @dataclasses.dataclass(frozen=True)
@@ -250,12 +256,14 @@ def validate(config: Config) -> Config:
                           f"{t.checkpoint_every_minutes}")
     if t.learning_rate <= 0:
         raise ConfigError(f"train.learning_rate must be > 0, got {t.learning_rate}")
-    if not 0 <= config.inference.fast_variation <= 1 / 3:
-        raise ConfigError(f"inference.fast_variation must be in [0, 1/3], got "
-                          f"{config.inference.fast_variation}")
-    if config.inference.fast_neighbours < 3:
-        raise ConfigError(f"inference.fast_neighbours must be >= 3, got "
-                          f"{config.inference.fast_neighbours}")
+    for field in ("fast_variation", "wide_variation"):
+        if not 0 <= getattr(config.inference, field) <= 1 / 3:
+            raise ConfigError(f"inference.{field} must be in [0, 1/3], got "
+                              f"{getattr(config.inference, field)}")
+    for field in ("fast_neighbours", "wide_neighbours"):
+        if getattr(config.inference, field) < 3:
+            raise ConfigError(f"inference.{field} must be >= 3, got "
+                              f"{getattr(config.inference, field)}")
     if t.init_from and len(t.init_from) not in (1, len(m.scales)):
         raise ConfigError(
             f"train.init_from names {len(t.init_from)} runs but model.scales has "

@@ -135,16 +135,16 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
                   batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
                   chunk_size: int | None = 100_000, radius: float | None = None,
                   neighbours: int | None = None, fast_variation: float | None = None,
-                  progress: bool = False,
+                  wide_variation: float | None = None, progress: bool = False,
                   report: Callable[[dict[str, Any]], None] | None = None
                   ) -> list[dict[str, Any]]:
     """Predicts the normals of many clouds with one model, each written as input + normals.
 
     Every path and argument is checked first (`io.plan_outputs`: inputs exist and are
     readable formats, outputs writable and never an input; then `k`, `viewpoint`,
-    `columns`, `radius`, `neighbours`, `fast_variation`), then the model is loaded once
-    (and `scales` checked), then each cloud is read, predicted and written (atomically)
-    in turn. An error stops at that cloud: the clouds before it are written, nothing of
+    `columns`, `radius`, `neighbours`, `fast_variation`, `wide_variation`), then the model is
+    loaded once (and `scales` checked), then each cloud is read, predicted and written
+    (atomically) in turn. An error stops at that cloud: the clouds before it are written, nothing of
     it or after it.
 
     Several processes (`distributed.initialize` first; every process calls this with the
@@ -164,20 +164,22 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
       scales: the patch scales expected, or None; must equal the model's.
       columns: the name of every column of text/``.npy`` inputs (see `io.read_cloud`).
       orient, viewpoint, k: see `orient_normals`.
-      batch_size, seed, chunk_size, radius, neighbours, fast_variation, progress: see
-        `predict_normals`.
+      batch_size, seed, chunk_size, radius, neighbours, fast_variation, wide_variation,
+        progress: see `predict_normals`.
       report: called with each cloud's summary as soon as it is written.
     Returns:
-      one summary dict per cloud: input, output, points, model, scales, seconds,
-      points_per_second, neighbourhood (`neighbourhood_summary`: the rule, radii and patch
-      sizes used, warnings, fast_share).
+      one summary dict per cloud: input, output, points, model, scales, neighbours (a knn
+      model's trained counts, else []), seconds, points_per_second, neighbourhood
+      (`neighbourhood_summary`: the rule, radii and patch sizes used, warnings, and the
+      fast path's fast_share, fast_tiers, fast_shares).
     Raises:
       InputError: a bad path or argument, unreadable/invalid input, mismatched scales.
       CheckpointError: no such model.
     """
     jobs = io.plan_outputs(inputs, output)
     check_orientation_args(viewpoint=viewpoint, k=k)
-    check_patch_overrides(radius=radius, neighbours=neighbours, fast_variation=fast_variation)
+    check_patch_overrides(radius=radius, neighbours=neighbours, fast_variation=fast_variation,
+                          wide_variation=wide_variation)
     if columns is not None:
         columns = io.check_column_names(columns, source="--columns")
         other = next((src for src, _ in jobs
@@ -202,7 +204,8 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
                 m, src, dst, columns=columns, orient=orient, viewpoint=viewpoint, k=k,
                 batch_size=batch_size, seed=seed, chunk_size=chunk_size, radius=radius,
                 neighbours=neighbours, fast_variation=fast_variation,
-                progress=progress and main, across_processes=processes > 1 and not split_files,
+                wide_variation=wide_variation, progress=progress and main,
+                across_processes=processes > 1 and not split_files,
                 write=main or split_files)
         except Exception as e:  # noqa: BLE001 - raised below, once every process knows
             if processes == 1:
@@ -227,16 +230,17 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
 
 
 def _predict_one(m: Model, src, dst, *, columns, orient, viewpoint, k, batch_size, seed,
-                 chunk_size, radius, neighbours, fast_variation, progress, across_processes,
-                 write) -> dict[str, Any]:
+                 chunk_size, radius, neighbours, fast_variation, wide_variation, progress,
+                 across_processes, write) -> dict[str, Any]:
     """Reads, predicts, orients and (when `write`) writes one cloud; returns its summary."""
     cloud = io.read_cloud(src, columns=columns)
     start = time.perf_counter()
     used: dict[str, Any] = {}
     normals = predict_normals(m, cloud.points, batch_size=batch_size, seed=seed,
                               chunk_size=chunk_size, radius=radius, neighbours=neighbours,
-                              fast_variation=fast_variation, progress=progress,
-                              name=src, summary=used, across_processes=across_processes)
+                              fast_variation=fast_variation,
+                              wide_variation=wide_variation, progress=progress, name=src,
+                              summary=used, across_processes=across_processes)
     if write:  # a process that does not write skips the orientation too
         normals = orient_normals(cloud.points, normals, orient=orient, viewpoint=viewpoint,
                                  k=k)
@@ -244,8 +248,10 @@ def _predict_one(m: Model, src, dst, *, columns, orient, viewpoint, k, batch_siz
     if write:
         io.save_cloud(dst, io.with_normals(cloud, normals), make_parents=True)
     n = cloud.points.shape[0]
+    mc = m.config.model
     return {"input": str(src), "output": str(dst), "points": n, "model": m.name,
             "scales": m.scales, "seconds": seconds,
+            "neighbours": list(mc.neighbours) if mc.neighbourhood == "knn" else [],
             "points_per_second": n / seconds if seconds > 0 else float("inf"),
             "neighbourhood": used}
 
@@ -280,7 +286,8 @@ def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, 
                  batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
                  chunk_size: int | None = 100_000, radius: float | None = None,
                  neighbours: int | None = None, fast_variation: float | None = None,
-                 progress: bool = False) -> dict[str, Any]:
+                 wide_variation: float | None = None, progress: bool = False
+                 ) -> dict[str, Any]:
     """Reads a cloud, predicts its normals and writes the cloud with them.
 
     The output is the input plus normals (`io.save_cloud`): every PLY property, element
@@ -293,7 +300,7 @@ def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, 
       input_path: the cloud to read.
       output_path: the file to write, or an existing folder (the input's name there).
       model, scales, columns, orient, viewpoint, k, batch_size, seed, chunk_size, radius,
-        neighbours, fast_variation, progress: see `predict_files`.
+        neighbours, fast_variation, wide_variation, progress: see `predict_files`.
     Returns:
       a summary dict: input, output, points, model, scales, seconds, points_per_second,
       neighbourhood (`neighbourhood_summary`: the rule, radii and patch sizes used,
@@ -306,4 +313,4 @@ def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, 
                          columns=columns, orient=orient, viewpoint=viewpoint, k=k,
                          batch_size=batch_size, seed=seed, chunk_size=chunk_size,
                          radius=radius, neighbours=neighbours, fast_variation=fast_variation,
-                         progress=progress)[0]
+                         wide_variation=wide_variation, progress=progress)[0]

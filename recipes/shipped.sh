@@ -73,6 +73,10 @@ train knn2 --init-from $RUNS/knn1 --set model.neighbourhood=knn --set model.neig
     --set train.epochs=5 --set data.patches_per_shape=100
 
 # 4. The fast path's threshold, chosen on the validation clouds, written with the weights.
+#    Its wide tier ships off (inference.wide_variation = 0): validation chose 0.016 at 512
+#    points (`bench/tune_fast_path.py --tier wide --wide-neighbours 512`), but on the held-back
+#    100k clouds the two tiers cost 2.26% against the network alone, over the 2% allowed
+#    (docs/NEIGHBOURHOODS.md); `--wide-variation 0.016` turns it on for noisy dense scans.
 THRESHOLD=$(python bench/tune_fast_path.py --ckpt $RUNS/knn2 --data $DATA/varied "${TUNE_SET[@]}" \
     | tail -1 | python -c "import json, sys; print(json.load(sys.stdin)['chosen_threshold'])")
 jaxnormals export $RUNS/knn2 -o "$SHIPPED" --set inference.fast_variation=$THRESHOLD

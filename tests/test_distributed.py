@@ -184,7 +184,7 @@ def printed(proc: subprocess.CompletedProcess) -> list[str]:
 
 
 @pytest.mark.parametrize("extra", [
-    ["--fast-variation", "0.01"],
+    ["--fast-variation", "0.01", "--wide-variation", "0.05"],
     pytest.param(["--neighbours", "40"], marks=pytest.mark.slow)], ids=["bbox-fast", "knn"])
 def test_two_processes_predict_one_cloud_as_one_process(exported, tmp_path, extra, capsys):
     cloud = tmp_path / "cloud.xyz"

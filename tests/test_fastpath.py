@@ -79,3 +79,83 @@ def test_export_sets_the_fast_threshold_but_not_the_parameter_layout(tiny_knn, t
                      "--set", "model.head_widths=8"]) == 2
     assert "changes the network's parameters" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def _noisy_plane_with_a_ridge(n=8000, seed=0):
+    """A plane (z = 0) with noise as large as the point spacing, and a 90-degree ridge."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-1, 1, (n, 2))
+    z = np.where(xy[:, 0] > 0.5, xy[:, 0] - 0.5, 0.0)
+    return np.column_stack([xy, z + 0.01 * rng.standard_normal(n)])
+
+
+def test_the_wide_tier_takes_noisy_flat_points_with_their_wide_pca_normal(tiny_knn):
+    pts = _noisy_plane_with_a_ridge()
+    query = np.arange(0, len(pts), 4)
+    full = predict.predict_normals(tiny_knn, pts, query, fast_variation=0.0)
+    summary = {}
+    fast = predict.predict_normals(tiny_knn, pts, query, fast_variation=0.01,
+                                   wide_variation=0.01, summary=summary)
+    small_pca, small = baselines.pca_with_variation(pts, query, k=16)
+    wide_pca, wide = baselines.pca_with_variation(
+        pts, query, k=tiny_knn.config.inference.wide_neighbours)
+    first = small < 0.01
+    second = ~first & (wide < 0.01)
+    # The noise hides the plane from 16 points, not from 512.
+    assert first.mean() < 0.05 and second.mean() > 0.5
+    assert summary["fast_shares"] == pytest.approx([first.mean(), second.mean()])
+    assert summary["fast_share"] == pytest.approx((first | second).mean())
+    np.testing.assert_array_equal(fast[first], small_pca[first])
+    np.testing.assert_array_equal(fast[second], wide_pca[second])
+    rest = ~(first | second)
+    np.testing.assert_array_equal(fast[rest], full[rest])     # the network, bit for bit
+    # what it takes lies on one of the two planes, near its normal (a wide neighbourhood
+    # close to the crease tilts a little), ...
+    slope = pts[query, 0] > 0.5
+    truth = np.where(slope[:, None], np.array([-1.0, 0, 1]) / np.sqrt(2), np.array([0.0, 0, 1]))
+    error = np.degrees(np.arccos(np.clip(np.abs(np.sum(fast * truth, 1)), 0, 1)))[second]
+    assert error.max() < 10 and np.quantile(error, 0.9) < 3
+    # ... and the ridge's crease goes to the network
+    crease = np.abs(pts[query, 0] - 0.5) < 0.05
+    assert rest[crease].mean() > 0.9
+    # a fast_variation of 0 turns both tiers off; a wide_variation of 0 the wide one only
+    np.testing.assert_array_equal(predict.predict_normals(
+        tiny_knn, pts, query, fast_variation=0.0, wide_variation=0.01), full)
+    summary = {}
+    predict.predict_normals(tiny_knn, pts, query, fast_variation=0.01, wide_variation=0.0,
+                            summary=summary)
+    assert summary["fast_shares"] == pytest.approx([first.mean()])
+
+
+def test_the_wide_tier_is_dropped_on_clouds_smaller_than_its_neighbourhood(tiny_knn):
+    pts = _noisy_plane_with_a_ridge(200)
+    summary = {}
+    out = predict.predict_normals(tiny_knn, pts, fast_variation=0.01, wide_variation=0.3,
+                                  summary=summary)
+    assert len(summary["fast_shares"]) == 1 and np.isfinite(out).all()
+
+
+def test_the_wide_threshold_is_checked(tiny_knn):
+    with pytest.raises(InputError, match=r"wide_variation must be in \[0, 1/3\]"):
+        predict.predict_normals(tiny_knn, _plane_with_a_bump(500), wide_variation=-0.1)
+    with pytest.raises(Exception, match=r"inference.wide_variation must be in \[0, 1/3\]"):
+        from jaxnormals import config
+        config.validate(dataclasses.replace(tiny_knn.config, inference=dataclasses.replace(
+            tiny_knn.config.inference, wide_variation=0.4)))
+
+
+def test_the_command_reports_each_tier_and_a_knn_models_counts(tiny_knn, tmp_path, capsys):
+    from jaxnormals import cli
+
+    run = predict.export_model(tiny_knn, tmp_path / "run")
+    cloud = tmp_path / "plane.xyz"
+    np.savetxt(cloud, _noisy_plane_with_a_ridge(), fmt="%.6f")
+    assert cli.main(["predict", str(cloud), "-o", str(tmp_path / "out.xyz"), "--ckpt", str(run),
+                     "--no-progress", "--fast-variation", "0.01",
+                     "--wide-variation", "0.01"]) == 0
+    first, second = capsys.readouterr().out.splitlines()
+    assert "(16-point PCA " in first and ", 512-point PCA " in first
+    assert "model run (knn 48)" in second
+    assert cli.main(["predict", str(cloud), "-o", str(tmp_path / "off.xyz"), "--ckpt", str(run),
+                     "--no-progress", "--wide-variation", "0.5"]) == 2
+    assert "wide_variation must be in [0, 1/3]" in capsys.readouterr().err

@@ -97,6 +97,21 @@ def test_from_scratch_starts_stage_9_from_the_bbox_recipe(tmp_path):
     assert outs == [export] and not any("jaxnormals/weights" in o for o in outs)
 
 
+def test_the_shipped_export_writes_the_tuned_threshold_and_leaves_the_wide_tier_off(tmp_path):
+    """Stage 10's export sets the first tier's threshold to what its tuning run printed (the
+    stub prints 0.03) and nothing else, so the wide tier stays off (the shipped config's)."""
+    from jaxnormals import config as config_lib
+
+    cmds = dry_run(tmp_path, ROOT / "recipes" / "shipped.sh")
+    export = [c for c in cmds if c[:2] == ["jaxnormals", "export"]][-1]
+    sets = [export[i + 1] for i, word in enumerate(export) if word == "--set"]
+    assert sets == ["inference.fast_variation=0.03"]
+    built = config_lib.validate(config_lib.override(config_lib.Config(), sets))
+    shipped = config_lib.load_json(ROOT / "jaxnormals/weights/default/config.json")
+    assert built.inference.wide_variation == shipped.inference.wide_variation == 0
+    assert built.inference.wide_neighbours == shipped.inference.wide_neighbours
+
+
 def test_bbox_recipe_reproduces_the_bbox_v1_config(tmp_path):
     """The recipe's stage 8b (the last run averaged, whose config ships beside bbox-v1) builds
     the same config as jaxnormals/weights/bbox-v1/config.json, but for its folders; and the

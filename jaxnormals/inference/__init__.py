@@ -16,11 +16,18 @@ the command all call it; `predict_normals` is its checked, chunked form for whol
 
     models       Model and its life: load, export, the shipped weights, averages, radii
     prediction   Prediction, block_batches, predict (the network over patches, by blocks)
-    clouds       predict_normals (whole clouds: checks, overrides, fast path, chunks) and
+    clouds       predict_normals (whole clouds: checks, overrides, fast path, chunks),
+                 the fast path's tiers (fast_path_tiers, classical_tiers) and
                  neighbourhood_summary
 """
 
-from jaxnormals.inference.clouds import MIN_PATCH_POINTS, neighbourhood_summary, predict_normals
+from jaxnormals.inference.clouds import (
+    MIN_PATCH_POINTS,
+    classical_tiers,
+    fast_path_tiers,
+    neighbourhood_summary,
+    predict_normals,
+)
 from jaxnormals.inference.models import (
     DEFAULT_MODEL,
     Model,
@@ -58,8 +65,10 @@ __all__ = [
     "at_radii",
     "average_models",
     "block_batches",
+    "classical_tiers",
     "default_model_path",
     "export_model",
+    "fast_path_tiers",
     "inference_chunk",
     "load_default_model",
     "load_model",

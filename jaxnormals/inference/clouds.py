@@ -11,6 +11,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from scipy.spatial import cKDTree
 from tqdm.auto import tqdm
 
 from jaxnormals import baselines, distributed
@@ -22,6 +23,8 @@ from jaxnormals.sampling import PatchSampler
 # A patch should hold at least this many distinct points: fewer and the network sees
 # a handful of resampled points (`neighbourhood_summary` warns).
 MIN_PATCH_POINTS = 32
+# Query points per piece of a fast-path tier (the progress bar advances per piece).
+TIER_PIECE = 65_536
 
 
 def neighbourhood_summary(sampler: PatchSampler, *, probe: int = 256) -> dict[str, Any]:
@@ -58,6 +61,70 @@ def neighbourhood_summary(sampler: PatchSampler, *, probe: int = 256) -> dict[st
             "points": [int(c) for c in counts], "warnings": warnings}
 
 
+def fast_path_tiers(inference, num_cloud_points: int, *, fast_variation: float | None = None,
+                    wide_variation: float | None = None) -> list[tuple[int, float]]:
+    """The fast path's tiers for a cloud: [(neighbour count, variation threshold), ...].
+
+    The small tier (``inference.fast_neighbours``, `fast_variation`) takes flat, clean
+    regions; the wide one (``inference.wide_neighbours``, `wide_variation`) takes, of the
+    rest, regions flat over many points (noise averages out there). A threshold of 0, or a
+    cloud with fewer points than the tier's neighbourhood, drops the tier; `fast_variation`
+    0 drops both. None = the model's threshold.
+    """
+    fast = inference.fast_variation if fast_variation is None else float(fast_variation)
+    wide = inference.wide_variation if wide_variation is None else float(wide_variation)
+    if fast <= 0:
+        return []
+    tiers = [(inference.fast_neighbours, fast), (inference.wide_neighbours, wide)]
+    return [(k, t) for k, t in tiers if t > 0 and num_cloud_points >= k]
+
+
+def classical_tiers(points: np.ndarray, query: np.ndarray, tiers: list[tuple[int, float]],
+                    out: np.ndarray, *, tree=None, split: bool = False, name=None,
+                    bar: tqdm | None = None) -> tuple[np.ndarray, list[int]]:
+    """Runs the fast path's tiers in order on the query points no earlier tier took.
+
+    A tier takes the points whose k-point neighbourhood has a surface variation below its
+    threshold and writes their PCA normal (`baselines.pca_with_variation`) into `out`.
+    With `split`, each process computes its share of a tier's candidates and the shares are
+    gathered, so every process returns the same.
+
+    Args:
+      points: (N, 3) float the cloud.
+      query: (M,) int centre indices.
+      tiers: see `fast_path_tiers`.
+      out: (M, 3) float32, written at the points taken.
+      tree: the cloud's cKDTree (e.g. the sampler's), or None to build one.
+      split, name: across processes; the cloud's name for messages.
+      bar: a progress bar advanced by the points taken, piece by piece (not with `split`).
+    Returns:
+      (M,) bool the points taken, and the number each tier took.
+    """
+    taken = np.zeros(query.size, dtype=bool)
+    counts = []
+    if tree is None and tiers:
+        tree = cKDTree(points)
+    for k, threshold in tiers:
+        rest = np.flatnonzero(~taken)
+        lo, hi = distributed.process_rows(rest.size) if split else (0, rest.size)
+        flat = np.zeros(hi - lo, dtype=bool)
+        normals = np.empty((hi - lo, 3), dtype=np.float32)
+        for start in range(lo, hi, TIER_PIECE):
+            piece = slice(start - lo, min(start + TIER_PIECE, hi) - lo)
+            normals[piece], variation = baselines.pca_with_variation(
+                points, query[rest[lo:hi][piece]], k=k, tree=tree, workers=-1, source=name)
+            flat[piece] = variation < threshold
+            if bar is not None:
+                bar.update(int(flat[piece].sum()))
+        if split:  # the flat points and their normals of every share
+            flat = distributed.gather_rows(flat)
+            normals = distributed.gather_rows(normals)
+        out[rest[flat]] = normals[flat]
+        taken[rest[flat]] = True
+        counts.append(int(flat.sum()))
+    return taken, counts
+
+
 def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray | None = None,
                     *, batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
                     chunk_size: int | None = 100_000, radius: float | None = None,
@@ -65,6 +132,7 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
                     name: str | os.PathLike | None = None,
                     summary: dict[str, Any] | None = None,
                     fast_variation: float | None = None,
+                    wide_variation: float | None = None,
                     across_processes: bool = False) -> np.ndarray:
     """Unoriented normals at `query_indices` of a cloud, in bounded memory.
 
@@ -97,11 +165,15 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
         patches); the other scales keep their ratio to it.
       progress: show a tqdm bar with points/s.
       name: the cloud's file or name, for messages and the bar.
-      summary: a dict that receives `neighbourhood_summary` of the patches used, and
-        ``fast_share``, the fraction of the query given the fast path's normal.
+      summary: a dict that receives `neighbourhood_summary` of the patches used,
+        ``fast_share``, the fraction of the query given a fast-path normal,
+        ``fast_tiers``, the tiers used ([k, threshold] pairs, see `fast_path_tiers`), and
+        ``fast_shares``, the fraction each tier took.
       fast_variation: the fast path's threshold (see config.InferenceConfig; 0 = the
-        network everywhere), or None for the model's ``config.inference.fast_variation``.
-        Where the network runs, knn models give exactly the normals of the full network.
+        network everywhere, both tiers off), or None for the model's
+        ``config.inference.fast_variation``. Where the network runs, knn models give
+        exactly the normals of the full network.
+      wide_variation: the wide tier's threshold (0 = off), or None for the model's.
       across_processes: split the work over every process of the run (see above); the
         progress bar then counts this process's share.
     Returns:
@@ -116,7 +188,7 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     inference = model.config.inference
     threshold = inference.fast_variation if fast_variation is None else float(fast_variation)
     check_patch_overrides(radius=radius, neighbours=neighbours, fast_variation=threshold,
-                          name=name)
+                          wide_variation=wide_variation, name=name)
     sampler = model.sampler(points, radius=radius, neighbours=neighbours, name=name)
     if summary is not None:
         summary.update(neighbourhood_summary(sampler))
@@ -129,28 +201,24 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     label = None if name is None else os.fspath(name)
     split = across_processes and jax.process_count() > 1
     out = np.empty((query.size, 3), dtype=np.float32)
-    positions = np.arange(query.size)
-    fast = threshold > 0 and n >= inference.fast_neighbours
-    lo, hi = distributed.process_rows(query.size) if split else (0, query.size)
-    if fast:
-        fast_normals, variation = baselines.pca_with_variation(
-            sampler.points, query[lo:hi], k=inference.fast_neighbours, tree=sampler.tree,
-            workers=-1, source=name)
-        flat = variation < threshold
-        if split:  # the flat points and their normals of every share
-            flat = distributed.gather_rows(flat)
-            fast_normals = distributed.gather_rows(fast_normals.astype(np.float32))
-        out[flat] = fast_normals[flat]
-        positions = np.flatnonzero(~flat)
+    tiers = fast_path_tiers(inference, n, fast_variation=threshold,
+                            wide_variation=wide_variation)
+    # One bar over the whole query (the fast path's points count as they are taken);
+    # across processes it counts this process's share of the network's points.
+    bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=label or "predict",
+               smoothing=0.05)
+    taken, counts = classical_tiers(sampler.points, query, tiers, out, tree=sampler.tree,
+                                    split=split, name=name, bar=None if split else bar)
+    positions = np.flatnonzero(~taken)
     if summary is not None:
         summary["fast_share"] = 1.0 - positions.size / query.size
+        summary["fast_tiers"] = [list(t) for t in tiers]
+        summary["fast_shares"] = [c / query.size for c in counts]
     # The network's share: whole blocks of `positions`, numbered as in one process.
     first, stop = distributed.process_rows(positions.size, align=BLOCK) if split else (
         0, positions.size)
-    bar = tqdm(total=(stop - first) if split else query.size, unit="pt",
-               disable=not progress, desc=label or "predict", smoothing=0.05)
-    if not split:
-        bar.update(query.size - positions.size)
+    if split:
+        bar.reset(total=stop - first)
     mine = np.empty((stop - first, 3), dtype=np.float32)
     for start in range(first, stop, chunk):
         part = np.arange(start, min(start + chunk, stop))
