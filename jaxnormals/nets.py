@@ -334,18 +334,18 @@ class NormalEstimator(nn.Module):
                           variable_axes={"params": 0, "batch_stats": 0},
                           split_rngs={"params": True})
         out = subnets(c, name="scales")(patches, train)
-        batch = patches.shape[0]
-        if c.num_scales > 1:
-            gate_in = out["global_feature"].reshape(batch, -1)
-            scale_logits = ScaleGate(c, name="gate")(gate_in, train)
-        else:
-            scale_logits = jnp.zeros((batch, 1), jnp.float32)
-        return _select_scale(out, scale_logits)
+        return _select_scale(out, c, lambda g: ScaleGate(c, name="gate")(g, train))
 
 
-def _select_scale(out: dict[str, jnp.ndarray], scale_logits: jnp.ndarray):
-    """The model's output from the subnetworks' stacked outputs (B, S, ...) and the gate's
-    (B, S) logits: the normal of the highest-weight scale, and the extras."""
+def _select_scale(out: dict[str, jnp.ndarray], config: ModelConfig, gate):
+    """The model's output from the subnetworks' stacked outputs (B, S, ...): the gate's
+    (B, S) logits (`gate` of the (B, S * F) global features; zeros for one scale), the
+    normal of the highest-weight scale, and the extras."""
+    batch = out["normal"].shape[0]
+    if config.num_scales > 1:
+        scale_logits = gate(out["global_feature"].reshape(batch, -1))
+    else:
+        scale_logits = jnp.zeros((batch, 1), jnp.float32)
     weights = jax.nn.softmax(scale_logits, axis=-1)
     selected = jnp.argmax(weights, axis=-1).astype(jnp.int32)
     normal = jnp.take_along_axis(out["normal"], selected[:, None, None], axis=1)[:, 0]
@@ -454,12 +454,8 @@ def _apply_distinct(variables: Variables, patches: jnp.ndarray, config: ModelCon
             out["point_logits"] = jnp.tile(out["point_logits"], (1, k // d))
             outs.append(out)
         out = {name: jnp.stack([o[name] for o in outs], axis=1) for name in outs[0]}
-        if config.num_scales > 1:
-            gate_in = out["global_feature"].reshape(x.shape[0], -1)
-            scale_logits = ScaleGate(config).apply(gate_variables(), gate_in, False)
-        else:
-            scale_logits = jnp.zeros((x.shape[0], 1), jnp.float32)
-        return _select_scale(out, scale_logits)
+        return _select_scale(out, config,
+                             lambda g: ScaleGate(config).apply(gate_variables(), g, False))
 
     normal, extras = _in_chunks(run, patches, chunk_size)
     chex.assert_shape(normal, (patches.shape[0], 3))
