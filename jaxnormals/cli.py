@@ -71,6 +71,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the fast path's wide tier: of the rest, PCA normals where a wide "
                         "neighbourhood (the model's, 512 points) is flatter than T (noisy, "
                         "dense scans); 0 turns it off (default: the model's)")
+    p.add_argument("--dtype", choices=("model", "auto", "float32", "bfloat16"), default=None,
+                   help="the network's compute dtype: auto = bfloat16 where matmuls in it are "
+                        "fast (GPU, a CPU with AMX or AVX512-BF16), else float32 (default: "
+                        "the model's)")
     p.add_argument("--columns", type=flags.column_names, default=None, metavar="NAME,...",
                    help="text/.npy inputs: the name of every column, e.g. x,y,z,r,g,b "
                         "(x,y,z required; nx,ny,nz mark normals). Default: a header line's "
@@ -173,8 +177,8 @@ def _predict(args: argparse.Namespace) -> None:
         orient=args.orient, viewpoint=args.viewpoint, k=args.k, batch_size=args.batch_size,
         seed=args.seed, chunk_size=args.chunk_size, radius=args.radius,
         neighbours=args.neighbours, fast_variation=args.fast_variation,
-        wide_variation=args.wide_variation, progress=not (args.no_progress or args.quiet),
-        report=report)
+        wide_variation=args.wide_variation, dtype=args.dtype,
+        progress=not (args.no_progress or args.quiet), report=report)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -26,6 +26,7 @@ NORMAL_LOSSES = ("euclidean", "squared")
 OPTIMIZERS = ("sgd", "adam", "adamw")
 SCHEDULES = ("constant", "cosine")
 DTYPES = ("float32", "bfloat16")
+INFERENCE_DTYPES = ("model", "auto") + DTYPES
 NEIGHBOURHOODS = ("bbox", "knn")
 # The knn rule's link to the paper's scales: on the built-in training shapes (100k points) the
 # median distance to the 64th nearest point is 0.0150 of the bounding-box diagonal, so a ball
@@ -188,6 +189,10 @@ class InferenceConfig:
     # over many points). 0 = off; fast_variation = 0 turns both tiers off.
     wide_variation: float = 0.0
     wide_neighbours: int = 512
+    # The network's compute dtype in prediction: "model" (model.dtype), "float32",
+    # "bfloat16", or "auto": bfloat16 where the hardware has fast bf16 matmuls (a GPU or TPU,
+    # a CPU with AMX or AVX512-BF16), else float32 (inference.prediction.compute_dtype).
+    dtype: str = "model"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -256,6 +261,9 @@ def validate(config: Config) -> Config:
                           f"{t.checkpoint_every_minutes}")
     if t.learning_rate <= 0:
         raise ConfigError(f"train.learning_rate must be > 0, got {t.learning_rate}")
+    if config.inference.dtype not in INFERENCE_DTYPES:
+        raise ConfigError(f"inference.dtype must be one of {INFERENCE_DTYPES}, got "
+                          f"{config.inference.dtype!r}")
     for field in ("fast_variation", "wide_variation"):
         if not 0 <= getattr(config.inference, field) <= 1 / 3:
             raise ConfigError(f"inference.{field} must be in [0, 1/3], got "

@@ -79,5 +79,8 @@ train knn2 --init-from $RUNS/knn1 --set model.neighbourhood=knn --set model.neig
 #    (docs/NEIGHBOURHOODS.md); `--wide-variation 0.016` turns it on for noisy dense scans.
 THRESHOLD=$(python bench/tune_fast_path.py --ckpt $RUNS/knn2 --data $DATA/varied "${TUNE_SET[@]}" \
     | tail -1 | python -c "import json, sys; print(json.load(sys.stdin)['chosen_threshold'])")
-jaxnormals export $RUNS/knn2 -o "$SHIPPED" --set inference.fast_variation=$THRESHOLD
+# Prediction computes in bfloat16 where the hardware's bf16 matmuls are fast (inference.dtype
+# auto: a GPU, a CPU with AMX or AVX512-BF16), float32 elsewhere.
+jaxnormals export $RUNS/knn2 -o "$SHIPPED" --set inference.fast_variation=$THRESHOLD \
+    --set inference.dtype=auto
 echo "shipped: $SHIPPED (fast path threshold $THRESHOLD)"

@@ -173,3 +173,50 @@ def test_average_models_refuses_other_architectures_and_radii(tiny):
     moved = at_radii(tiny, tuple(s * 2 for s in tiny.scales))
     with pytest.raises(InputError, match="architectures or patch radii differ"):
         average_models([tiny, moved])
+
+
+def test_fast_bf16_reads_the_platform_and_the_cpu_flags():
+    from jaxnormals.inference import fast_bf16
+
+    assert fast_bf16("gpu") and fast_bf16("tpu")
+    assert fast_bf16("cpu", "flags : fpu sse2 avx512f amx_bf16 amx_tile")
+    assert fast_bf16("cpu", "flags : fpu avx512_bf16")
+    assert not fast_bf16("cpu", "flags : fpu sse2 avx2 avx512f")
+    assert not fast_bf16("cpu", "")
+
+
+def test_the_compute_dtype_reaches_the_network(tiny, monkeypatch):
+    from jaxnormals.inference import Model, compute_dtype, predict_normals
+    from jaxnormals.inference import prediction as prediction_module
+
+    points = _sphere(3000)
+    query = np.arange(0, 3000, 7)
+    model_dtype = predict_normals(tiny, points, query, fast_variation=0.0)
+    f32 = predict_normals(tiny, points, query, fast_variation=0.0, dtype="float32")
+    bf16 = predict_normals(tiny, points, query, fast_variation=0.0, dtype="bfloat16")
+    np.testing.assert_array_equal(model_dtype, f32)            # tiny's model.dtype
+    cos = np.abs(np.sum(f32.astype(np.float64) * bf16, axis=1))
+    assert not np.array_equal(f32, bf16) and np.degrees(np.arccos(np.clip(cos, 0, 1))).mean() < 2
+    # "auto" follows the hardware; the model's inference.dtype is the default
+    auto = Model(dataclasses.replace(tiny.config, inference=dataclasses.replace(
+        tiny.config.inference, dtype="auto")), tiny.variables, "auto")
+    for fast, expected in ((True, bf16), (False, f32)):
+        monkeypatch.setattr(prediction_module, "fast_bf16", lambda fast=fast: fast)
+        assert compute_dtype(auto) == ("bfloat16" if fast else "float32")
+        np.testing.assert_array_equal(
+            predict_normals(auto, points, query, fast_variation=0.0), expected)
+    with pytest.raises(InputError, match="dtype must be one of"):
+        predict_normals(tiny, points, query, dtype="half")
+
+
+def test_inference_dtype_is_checked_in_configs_and_files(tmp_path):
+    from jaxnormals import config, predict
+
+    with pytest.raises(config.ConfigError, match="inference.dtype must be one of"):
+        config.validate(dataclasses.replace(config.Config(), inference=config.InferenceConfig(
+            dtype="half")))
+    cloud = tmp_path / "c.xyz"
+    np.savetxt(cloud, _sphere(100))
+    with pytest.raises(InputError, match="dtype must be one of"):
+        predict.predict_files([cloud], tmp_path / "out.xyz", dtype="half")
+    assert not (tmp_path / "out.xyz").exists()

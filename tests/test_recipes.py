@@ -4,6 +4,7 @@ the committed bbox-v1 weights were trained with, and (slow) the smoke mode runs 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shlex
 import subprocess
@@ -99,17 +100,18 @@ def test_from_scratch_starts_stage_9_from_the_bbox_recipe(tmp_path):
 
 def test_the_shipped_export_writes_the_tuned_threshold_and_leaves_the_wide_tier_off(tmp_path):
     """Stage 10's export sets the first tier's threshold to what its tuning run printed (the
-    stub prints 0.03) and nothing else, so the wide tier stays off (the shipped config's)."""
+    stub prints 0.03) and the compute dtype, as the shipped config has them; the wide tier
+    stays off."""
     from jaxnormals import config as config_lib
 
     cmds = dry_run(tmp_path, ROOT / "recipes" / "shipped.sh")
     export = [c for c in cmds if c[:2] == ["jaxnormals", "export"]][-1]
     sets = [export[i + 1] for i, word in enumerate(export) if word == "--set"]
-    assert sets == ["inference.fast_variation=0.03"]
+    assert sets == ["inference.fast_variation=0.03", "inference.dtype=auto"]
     built = config_lib.validate(config_lib.override(config_lib.Config(), sets))
     shipped = config_lib.load_json(ROOT / "jaxnormals/weights/default/config.json")
-    assert built.inference.wide_variation == shipped.inference.wide_variation == 0
-    assert built.inference.wide_neighbours == shipped.inference.wide_neighbours
+    assert built.inference == dataclasses.replace(shipped.inference, fast_variation=0.03)
+    assert shipped.inference.wide_variation == 0
 
 
 def test_bbox_recipe_reproduces_the_bbox_v1_config(tmp_path):

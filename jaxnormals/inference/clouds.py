@@ -132,7 +132,7 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
                     name: str | os.PathLike | None = None,
                     summary: dict[str, Any] | None = None,
                     fast_variation: float | None = None,
-                    wide_variation: float | None = None,
+                    wide_variation: float | None = None, dtype: str | None = None,
                     across_processes: bool = False) -> np.ndarray:
     """Unoriented normals at `query_indices` of a cloud, in bounded memory.
 
@@ -174,6 +174,8 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
         ``config.inference.fast_variation``. Where the network runs, knn models give
         exactly the normals of the full network.
       wide_variation: the wide tier's threshold (0 = off), or None for the model's.
+      dtype: the network's compute dtype ("model", "float32", "bfloat16", "auto"; see
+        `prediction.compute_dtype`), or None for the model's ``inference.dtype``.
       across_processes: split the work over every process of the run (see above); the
         progress bar then counts this process's share.
     Returns:
@@ -224,7 +226,8 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
         part = np.arange(start, min(start + chunk, stop))
         mine[part - first] = predict(
             model, points, query[positions[part]], batch_size=batch_size, seed=seed,
-            progress=bar, name=label, block_start=start // BLOCK, sampler=sampler).normals
+            progress=bar, name=label, block_start=start // BLOCK, sampler=sampler,
+            dtype=dtype).normals
     out[positions] = distributed.gather_rows(mine) if split else mine
     bar.close()
     return out

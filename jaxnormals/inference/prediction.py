@@ -15,6 +15,7 @@ of patches in flight; nothing of size N * K is ever allocated.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -27,6 +28,7 @@ from tqdm.auto import tqdm
 
 from jaxnormals import baselines, nets
 from jaxnormals.checks import check_indices, check_int
+from jaxnormals.config import INFERENCE_DTYPES
 from jaxnormals.errors import InputError
 from jaxnormals.inference.models import Model
 from jaxnormals.sampling import PatchSampler, prefetch
@@ -43,6 +45,8 @@ INFERENCE_CHUNK = 8
 CHUNK_FROM_WIDTH = 512
 # Neighbours of the PCA normal used at isolated points (see `predict`).
 FALLBACK_NEIGHBOURS = 10
+# /proc/cpuinfo flags of CPUs whose bf16 matmuls XLA runs fast (AMX tiles, AVX512-BF16).
+FAST_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
 @struct.dataclass
@@ -64,6 +68,38 @@ class Prediction:
     point_logits: Any = None
     plane_labels: Any = None
     patches: Any = None
+
+
+def fast_bf16(platform: str | None = None, cpu_flags: str | None = None) -> bool:
+    """Whether bf16 matmuls are fast here: any GPU or TPU, or a CPU with a flag of
+    FAST_BF16_CPU_FLAGS (read from /proc/cpuinfo unless `cpu_flags` is given; False where
+    it cannot be read)."""
+    platform = jax.default_backend() if platform is None else platform
+    if platform != "cpu":
+        return True
+    if cpu_flags is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpu_flags = next((line for line in f if line.startswith("flags")), "")
+        except OSError:
+            return False
+    flags = set(cpu_flags.split())
+    return any(flag in flags for flag in FAST_BF16_CPU_FLAGS)
+
+
+def compute_dtype(model: Model, dtype: str | None = None) -> str:
+    """The network's compute dtype for prediction: `dtype` or the model's
+    ``inference.dtype`` ("model": its ``model.dtype``; "auto": bfloat16 when `fast_bf16`,
+    else float32). On the shipped model bfloat16 is 1.6x faster on this project's AMX CPU,
+    its validation mean 0.04% from float32's (bench/README.md)."""
+    requested = model.config.inference.dtype if dtype is None else dtype
+    if requested not in INFERENCE_DTYPES:
+        raise InputError(f"dtype must be one of {INFERENCE_DTYPES}, got {requested!r}")
+    if requested == "model":
+        return model.config.model.dtype
+    if requested == "auto":
+        return "bfloat16" if fast_bf16() else "float32"
+    return requested
 
 
 def inference_chunk(model_config) -> int | None:
@@ -158,7 +194,8 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
             seed: int = 0, keep_patches: bool = False, progress: bool | tqdm = False,
             name: str | None = None, block_start: int = 0,
             sampler: PatchSampler | None = None,
-            devices: Sequence[jax.Device] | None = None) -> Prediction:
+            devices: Sequence[jax.Device] | None = None, dtype: str | None = None
+            ) -> Prediction:
     """Predicts normals at `query_indices` of a cloud (all points when None).
 
     The one prediction loop of the package: patches are cut block by block (see
@@ -185,6 +222,8 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
         calls; built when None.
       devices: the devices each batch is split over (default ``jax.local_devices()``);
         `batch_size` is rounded up to a multiple of their number.
+      dtype: the network's compute dtype (see `compute_dtype`), or None for the model's
+        ``inference.dtype``.
     Returns:
       a `Prediction` of NumPy arrays.
     Raises:
@@ -194,6 +233,7 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
     seed = check_int(seed, "seed", 0, name=name)
     block_start = check_int(block_start, "block_start", 0, name=name)
     mc = model.config.model
+    mc = dataclasses.replace(mc, dtype=compute_dtype(model, dtype))
     with_plane = normals is not None
     if sampler is None:
         sampler = model.sampler(points, normals, name=name)
