@@ -26,7 +26,9 @@ def main():
                                                                       data_dir=args.data))
     clouds = pcpnet.load_split(resolve_data_dir(config), config.data.val_list)
     for dtype in ("float32", "bfloat16", "float32", "bfloat16"):
-        cfg = dataclasses.replace(config, model=dataclasses.replace(config.model, dtype=dtype))
+        # both fields: prediction computes in inference.dtype ("model" follows model.dtype)
+        cfg = dataclasses.replace(config, model=dataclasses.replace(config.model, dtype=dtype),
+                                  inference=dataclasses.replace(config.inference, dtype=dtype))
         m = Model(cfg, model.variables, model.name)
         start = time.perf_counter()
         rmse = validation_rmse(m, clouds, points_per_cloud=args.points)
