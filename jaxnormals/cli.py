@@ -144,7 +144,7 @@ def _trained_patches(summary: dict) -> str:
 
 
 def _tier_shares(hood: dict) -> str:
-    """' (16-point PCA 30.0%, 256-point PCA 15.1%)' for a fast path of two tiers, else ''."""
+    """' (16-point PCA 30.0%, 512-point PCA 15.1%)' for a fast path of two tiers, else ''."""
     tiers = hood.get("fast_tiers", [])
     if len(tiers) < 2:
         return ""

@@ -23,7 +23,6 @@ import numpy as np
 
 from jaxnormals import distributed, io, orientation
 from jaxnormals.checks import check_patch_overrides
-from jaxnormals.config import INFERENCE_DTYPES
 from jaxnormals.errors import InputError
 from jaxnormals.inference import (
     BLOCK,
@@ -143,10 +142,10 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
 
     Every path and argument is checked first (`io.plan_outputs`: inputs exist and are
     readable formats, outputs writable and never an input; then `k`, `viewpoint`,
-    `columns`, `radius`, `neighbours`, `fast_variation`, `wide_variation`), then the model is
-    loaded once (and `scales` checked), then each cloud is read, predicted and written
-    (atomically) in turn. An error stops at that cloud: the clouds before it are written, nothing of
-    it or after it.
+    `columns`, `radius`, `neighbours`, `fast_variation`, `wide_variation`, `dtype`), then the
+    model is loaded once (and `scales` checked), then each cloud is read, predicted and
+    written (atomically) in turn. An error stops at that cloud: the clouds before it are
+    written, nothing of it or after it.
 
     Several processes (`distributed.initialize` first; every process calls this with the
     same arguments): with at least as many clouds as processes, the clouds are shared out
@@ -180,9 +179,7 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
     jobs = io.plan_outputs(inputs, output)
     check_orientation_args(viewpoint=viewpoint, k=k)
     check_patch_overrides(radius=radius, neighbours=neighbours, fast_variation=fast_variation,
-                          wide_variation=wide_variation)
-    if dtype is not None and dtype not in INFERENCE_DTYPES:
-        raise InputError(f"dtype must be one of {INFERENCE_DTYPES}, got {dtype!r}")
+                          wide_variation=wide_variation, dtype=dtype)
     if columns is not None:
         columns = io.check_column_names(columns, source="--columns")
         other = next((src for src, _ in jobs

@@ -107,12 +107,13 @@ def classical_tiers(points: np.ndarray, query: np.ndarray, tiers: list[tuple[int
     for k, threshold in tiers:
         rest = np.flatnonzero(~taken)
         lo, hi = distributed.process_rows(rest.size) if split else (0, rest.size)
-        flat = np.zeros(hi - lo, dtype=bool)
-        normals = np.empty((hi - lo, 3), dtype=np.float32)
-        for start in range(lo, hi, TIER_PIECE):
-            piece = slice(start - lo, min(start + TIER_PIECE, hi) - lo)
+        candidates = query[rest[lo:hi]]
+        flat = np.zeros(candidates.size, dtype=bool)
+        normals = np.empty((candidates.size, 3), dtype=np.float32)
+        for start in range(0, candidates.size, TIER_PIECE):
+            piece = slice(start, start + TIER_PIECE)
             normals[piece], variation = baselines.pca_with_variation(
-                points, query[rest[lo:hi][piece]], k=k, tree=tree, workers=-1, source=name)
+                points, candidates[piece], k=k, tree=tree, workers=-1, source=name)
             flat[piece] = variation < threshold
             if bar is not None:
                 bar.update(int(flat[piece].sum()))
@@ -188,9 +189,8 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     check_int(batch_size, "batch_size", 1, name=name)
     check_int(seed, "seed", 0, name=name)
     inference = model.config.inference
-    threshold = inference.fast_variation if fast_variation is None else float(fast_variation)
-    check_patch_overrides(radius=radius, neighbours=neighbours, fast_variation=threshold,
-                          wide_variation=wide_variation, name=name)
+    check_patch_overrides(radius=radius, neighbours=neighbours, fast_variation=fast_variation,
+                          wide_variation=wide_variation, dtype=dtype, name=name)
     sampler = model.sampler(points, radius=radius, neighbours=neighbours, name=name)
     if summary is not None:
         summary.update(neighbourhood_summary(sampler))
@@ -203,7 +203,7 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     label = None if name is None else os.fspath(name)
     split = across_processes and jax.process_count() > 1
     out = np.empty((query.size, 3), dtype=np.float32)
-    tiers = fast_path_tiers(inference, n, fast_variation=threshold,
+    tiers = fast_path_tiers(inference, n, fast_variation=fast_variation,
                             wide_variation=wide_variation)
     # One bar over the whole query (the fast path's points count as they are taken);
     # across processes it counts this process's share of the network's points.

@@ -27,8 +27,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from jaxnormals import baselines, nets
-from jaxnormals.checks import check_indices, check_int
-from jaxnormals.config import INFERENCE_DTYPES
+from jaxnormals.checks import check_indices, check_int, check_patch_overrides
 from jaxnormals.errors import InputError
 from jaxnormals.inference.models import Model
 from jaxnormals.sampling import PatchSampler, prefetch
@@ -77,14 +76,18 @@ def fast_bf16(platform: str | None = None, cpu_flags: str | None = None) -> bool
     platform = jax.default_backend() if platform is None else platform
     if platform != "cpu":
         return True
-    if cpu_flags is None:
-        try:
-            with open("/proc/cpuinfo") as f:
-                cpu_flags = next((line for line in f if line.startswith("flags")), "")
-        except OSError:
-            return False
-    flags = set(cpu_flags.split())
+    flags = set((_cpu_flags() if cpu_flags is None else cpu_flags).split())
     return any(flag in flags for flag in FAST_BF16_CPU_FLAGS)
+
+
+@functools.cache
+def _cpu_flags() -> str:
+    """The first 'flags' line of /proc/cpuinfo ('' where it cannot be read), read once."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line for line in f if line.startswith("flags")), "")
+    except OSError:
+        return ""
 
 
 def compute_dtype(model: Model, dtype: str | None = None) -> str:
@@ -93,8 +96,7 @@ def compute_dtype(model: Model, dtype: str | None = None) -> str:
     else float32). On the shipped model bfloat16 is 1.6x faster on this project's AMX CPU,
     its validation mean 0.04% from float32's (bench/README.md)."""
     requested = model.config.inference.dtype if dtype is None else dtype
-    if requested not in INFERENCE_DTYPES:
-        raise InputError(f"dtype must be one of {INFERENCE_DTYPES}, got {requested!r}")
+    check_patch_overrides(dtype=requested)
     if requested == "model":
         return model.config.model.dtype
     if requested == "auto":
