@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 
 from jaxnormals.checks import check_cloud, check_indices
 from jaxnormals.errors import InputError
+from jaxnormals.sampling.patches import tree_order
 
 __all__ = ["DEFAULT_K_SWEEP", "jet_coefficient_count", "jet_normals", "pca_normals",
            "pca_with_variation"]
@@ -80,17 +81,21 @@ def _check_neighbours(neighbours, m: int, n: int, k: int, where) -> np.ndarray |
 
 
 def _neighbourhoods(pts, q, k, tree, workers, chunk, neighbours=None):
-    """Yield (slice, neighbours (c, k, 3) float64, query points (c, 3)) per chunk."""
+    """Yield (rows, neighbours (c, k, 3) float64, query points (c, 3)) per chunk: `rows`
+    indexes `q`, in the tree's spatial order when the tree is queried (`tree_order`: the
+    queries run faster, each row's result is the same)."""
     if chunk < 1:
         raise InputError(f"chunk must be >= 1, got {chunk}")
+    order = None if neighbours is not None else tree_order(tree, q)
     for start in range(0, q.shape[0], chunk):
-        sl = slice(start, min(start + chunk, q.shape[0]))
-        centres = pts[q[sl]]
+        stop = min(start + chunk, q.shape[0])
+        rows = slice(start, stop) if order is None else order[start:stop]
+        centres = pts[q[rows]]
         if neighbours is None:
             _, idx = tree.query(centres, k=k, workers=workers)
         else:
-            idx = neighbours[sl, :k]
-        yield sl, pts[idx.reshape(-1, k)], centres
+            idx = neighbours[rows, :k]
+        yield rows, pts[idx.reshape(-1, k)], centres
 
 
 def _pca_frames(nb):
@@ -128,8 +133,8 @@ def pca_normals(points, query_indices=None, *, k: int, tree: cKDTree | None = No
     pts, q, tree = _prepare(points, query_indices, k, tree, source)
     nbrs = _check_neighbours(neighbours, q.shape[0], pts.shape[0], k, source)
     out = np.empty((q.shape[0], 3), dtype=np.float32)
-    for sl, nb, _ in _neighbourhoods(pts, q, k, tree, workers, chunk, nbrs):
-        out[sl] = _pca_frames(nb)[:, :, 0]
+    for rows, nb, _ in _neighbourhoods(pts, q, k, tree, workers, chunk, nbrs):
+        out[rows] = _pca_frames(nb)[:, :, 0]
     return out
 
 
@@ -151,12 +156,12 @@ def pca_with_variation(points, query_indices=None, *, k: int, tree: cKDTree | No
     pts, q, tree = _prepare(points, query_indices, k, tree, source)
     normals = np.empty((q.shape[0], 3), dtype=np.float32)
     variation = np.empty(q.shape[0], dtype=np.float32)
-    for sl, nb, _ in _neighbourhoods(pts, q, k, tree, workers, chunk):
+    for rows, nb, _ in _neighbourhoods(pts, q, k, tree, workers, chunk):
         d = nb - nb.mean(axis=1, keepdims=True)
         values, vectors = np.linalg.eigh(np.matmul(d.transpose(0, 2, 1), d) / nb.shape[1])
-        normals[sl] = vectors[:, :, 0]
+        normals[rows] = vectors[:, :, 0]
         total = values.sum(axis=1)
-        variation[sl] = np.where(total > 0, values[:, 0] / np.where(total > 0, total, 1), 0)
+        variation[rows] = np.where(total > 0, values[:, 0] / np.where(total > 0, total, 1), 0)
     return normals, variation
 
 
@@ -218,7 +223,7 @@ def jet_normals(points, query_indices=None, *, k: int, order: int = 2,
     ix01 = int(np.flatnonzero((exps[:, 0] == 0) & (exps[:, 1] == 1))[0])
     eye = np.eye(n_coef)
     out = np.empty((q.shape[0], 3), dtype=np.float32)
-    for sl, nb, centres in _neighbourhoods(pts, q, k, tree, workers, chunk, nbrs):
+    for rows, nb, centres in _neighbourhoods(pts, q, k, tree, workers, chunk, nbrs):
         frames = _pca_frames(nb)                      # (c, 3, 3), columns ascending
         rel = nb - centres[:, None, :]                # (c, k, 3) relative to query point
         radius = np.sqrt((rel * rel).sum(-1).max(axis=1))
@@ -239,5 +244,5 @@ def jet_normals(points, query_indices=None, *, k: int, order: int = 2,
         # World normal = -a10 * e_x - a01 * e_y + e_z, e_z the smallest-eigenvalue axis.
         nrm = (frames[:, :, 0] - coef[:, ix10, None] * frames[:, :, 2]
                - coef[:, ix01, None] * frames[:, :, 1])
-        out[sl] = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+        out[rows] = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
     return out

@@ -204,3 +204,21 @@ def test_prediction_on_distinct_points_equals_the_network_on_tiled_patches():
     assert _angles(other, reference).max() > 1e-2
     with pytest.raises(ValueError, match="divisor"):
         nets.apply(model.variables, patches, config=mc, distinct_points=(5, 32))
+
+
+def test_knn_prediction_in_tree_order_returns_each_row_at_its_query_position(tiny_knn):
+    # predict cuts knn patches in the tree's spatial order and puts the rows back: row i
+    # must be the network's output on query[i]'s own patch, whatever the query order.
+    from jaxnormals import nets
+    from jaxnormals.inference import predict as predict_rows
+
+    pts, _ = _noisy_sphere(4000, 0.002)
+    query = np.random.default_rng(7).permutation(4000)[:300]
+    sampler = tiny_knn.sampler(pts)
+    pred = predict_rows(tiny_knn, pts, query, sampler=sampler, seed=3, keep_patches=True)
+    patches = sampler.patches(query, np.random.default_rng(3))
+    np.testing.assert_array_equal(pred.patches, patches)
+    normals, _ = nets.apply(tiny_knn.variables, patches, config=tiny_knn.config.model)
+    assert _angles(pred.normals, normals).max() < 1e-3
+    reversed_ = predict_rows(tiny_knn, pts, query[::-1], sampler=sampler, seed=3)
+    np.testing.assert_array_equal(reversed_.normals[::-1], pred.normals)

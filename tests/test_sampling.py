@@ -22,6 +22,7 @@ from jaxnormals.sampling import (
     epoch_center_indices,
     plane_labels,
     prefetch,
+    tree_order,
 )
 
 
@@ -433,3 +434,15 @@ def test_prefetch_early_close_stops_thread():
     assert not it._thread.is_alive()
     assert not any(t.name == "jaxnormals-prefetch" and t.is_alive()
                    for t in threading.enumerate())
+
+
+def test_tree_order_is_a_permutation_that_keeps_neighbours_together():
+    points, _ = _sphere(20_000, seed=3)
+    tree = cKDTree(points)
+    query = np.random.default_rng(0).permutation(20_000)[:5000]
+    order = tree_order(tree, query)
+    np.testing.assert_array_equal(np.sort(order), np.arange(5000))
+    step = lambda q: np.linalg.norm(np.diff(points[q], axis=0), axis=1).mean()  # noqa: E731
+    # consecutive queries lie close together, unlike the random order they came in
+    assert step(query[order]) < 0.2 * step(query)
+    assert tree_order(tree, np.zeros(0, np.int64)).size == 0

@@ -3,7 +3,8 @@
 Reproducibility: the query is cut into blocks of ``BLOCK`` consecutive positions and block
 ``b`` draws its random patch subsets from ``np.random.default_rng([seed, b])``, so the result
 depends only on ``seed`` and the query order, not on ``batch_size`` nor on where a query is
-split (see `block_batches`); knn patches depend on (seed, the point) alone.
+split (see `block_batches`); knn patches depend on (seed, the point) alone, so they are cut
+in the cKDTree's spatial order (`tree_order`, faster) and the rows put back.
 
 Devices: each network call is split over `jax.local_devices()` (a 1-D mesh, the batch on
 its "data" axis, the weights replicated), so one process uses every local GPU or CPU device;
@@ -30,7 +31,7 @@ from jaxnormals import baselines, nets
 from jaxnormals.checks import check_indices, check_int, check_patch_overrides
 from jaxnormals.errors import InputError
 from jaxnormals.inference.models import Model
-from jaxnormals.sampling import PatchSampler, prefetch
+from jaxnormals.sampling import PatchSampler, prefetch, tree_order
 
 # Query positions per random-number block: block b of a query (positions 128 b ... 128 b
 # + 127) draws its patch subsets from ``np.random.default_rng([seed, b])``.
@@ -252,8 +253,13 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
     if rows is not None:
         batch_size = -(-batch_size // rows.mesh.size) * rows.mesh.size
     variables = jax.device_put(model.variables, replicated)
-    batches = block_batches(sampler, query, batch_size=batch_size, seed=seed,
-                            block_start=block_start, with_labels=with_plane)
+    # A knn patch depends on (seed, its centre) alone: cut the patches in the tree's
+    # spatial order (faster neighbour queries and gathers, `tree_order`), then put the rows
+    # back in query order.
+    order = tree_order(sampler.tree, query) if sampler.neighbours is not None else None
+    batches = block_batches(sampler, query if order is None else query[order],
+                            batch_size=batch_size, seed=seed, block_start=block_start,
+                            with_labels=with_plane)
     parts: list[Prediction] = []
     own_bar = not isinstance(progress, tqdm)
     bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=name or "predict",
@@ -268,6 +274,10 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
     if own_bar:
         bar.close()
     pred = jax.tree.map(lambda *a: np.concatenate(a), *parts)
+    if order is not None:
+        rows = np.empty_like(order)
+        rows[order] = np.arange(order.size)
+        pred = jax.tree.map(lambda a: a[rows], pred)
     # A ball holding only its centre (an isolated point: the cloud is sparser than the
     # patch radius) gives an all-zero patch and no normal: use the PCA normal of the
     # point's nearest neighbours there instead.

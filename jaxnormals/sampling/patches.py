@@ -70,6 +70,25 @@ def point_keys(salt: int, centres: np.ndarray, scale: int, count: int) -> np.nda
     return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 2**53)
 
 
+def tree_order(tree: cKDTree, indices: np.ndarray) -> np.ndarray:
+    """The positions of `indices` sorted by their points' place in the tree's leaf order
+    (``tree.indices``), so that consecutive positions hold nearby points.
+
+    Queries made in this order touch the same tree nodes and cloud rows one after the
+    other: 256-neighbour queries on a 1M-point cloud given in random order ran 2.2x faster
+    (bench/README.md, "Query order"). Results of per-point computations do not change.
+
+    Args:
+      tree: the cKDTree of the cloud `indices` point into.
+      indices: (M,) int point indices in [0, tree.n).
+    Returns:
+      (M,) int64 permutation of range(M).
+    """
+    rank = np.empty(tree.n, dtype=np.int64)
+    rank[tree.indices] = np.arange(tree.n)
+    return np.argsort(rank[np.asarray(indices)], kind="stable")
+
+
 class PatchSampler:
     """Multi-scale patch sampler of one point cloud (PCPNet's rules, vectorised).
 
