@@ -26,6 +26,7 @@ import numpy as np
 import trimesh
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the full-network comparison imports the package
 
 
 def _rmse(normals: np.ndarray, truth: np.ndarray) -> float:
