@@ -275,9 +275,9 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
         bar.close()
     pred = jax.tree.map(lambda *a: np.concatenate(a), *parts)
     if order is not None:
-        rows = np.empty_like(order)
-        rows[order] = np.arange(order.size)
-        pred = jax.tree.map(lambda a: a[rows], pred)
+        inverse = np.empty_like(order)
+        inverse[order] = np.arange(order.size)
+        pred = jax.tree.map(lambda a: a[inverse], pred)
     # A ball holding only its centre (an isolated point: the cloud is sparser than the
     # patch radius) gives an all-zero patch and no normal: use the PCA normal of the
     # point's nearest neighbours there instead.
