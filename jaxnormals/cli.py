@@ -23,6 +23,7 @@ import sys
 from collections.abc import Sequence
 
 from jaxnormals import flags, runtime
+from jaxnormals.config import INFERENCE_DTYPES
 from jaxnormals.errors import InputError, JaxNormalsError
 
 __all__ = ["build_parser", "main"]
@@ -71,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the fast path's wide tier: of the rest, PCA normals where a wide "
                         "neighbourhood (the model's, 512 points) is flatter than T (noisy, "
                         "dense scans); 0 turns it off (default: the model's)")
-    p.add_argument("--dtype", choices=("model", "auto", "float32", "bfloat16"), default=None,
+    p.add_argument("--dtype", choices=INFERENCE_DTYPES, default=None,
                    help="the network's compute dtype: auto = bfloat16 where matmuls in it are "
                         "fast (GPU, a CPU with AMX or AVX512-BF16), else float32 (default: "
                         "the model's)")
