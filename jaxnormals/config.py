@@ -73,6 +73,9 @@ class ModelConfig:
     # Scale Estimation Network widths on the S concatenated global features; then S logits.
     gate_widths: tuple[int, ...] = (512, 256)
     # Compute dtype of the matmuls ("float32" or "bfloat16"); parameters stay float32.
+    # bfloat16 rounds the products' operands and accumulates in float32; inference also
+    # keeps activations in bf16, training keeps them, BatchNorm and gradients in float32
+    # (mixed precision, `jaxnormals/precision.py`).
     dtype: str = "float32"
     # BatchNorm running-average momentum (0.9 = PyTorch's momentum 0.1).
     bn_momentum: float = 0.9

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnormals import pooling
+from jaxnormals import pooling, precision
 from jaxnormals.config import ModelConfig
 from jaxnormals.errors import InputError
 from jaxnormals.geometry import normalize, pca_frame, quaternion_to_matrix
@@ -35,6 +35,22 @@ Variables = dict[str, Any]
 
 def _dtype(config: ModelConfig):
     return jnp.bfloat16 if config.dtype == "bfloat16" else jnp.float32
+
+
+def _activation_dtype(dtype: Any, train: bool) -> Any:
+    """The dtype of activations and BatchNorm: `dtype`, except in bfloat16 training, which
+    keeps them in float32 and rounds only the products' operands (`_dense`)."""
+    return jnp.float32 if train else dtype
+
+
+def _dense(width: int, dtype: Any, train: bool, **kwargs) -> nn.Dense:
+    """An nn.Dense computing in `dtype`; in bfloat16 training a float32 layer whose product
+    is bf16 x bf16 -> float32 forward and backward (`precision.bf16_dot_general`: XLA's own
+    bf16 layer, bf16 out, was slower to train than float32)."""
+    if train and dtype == jnp.bfloat16:
+        return nn.Dense(width, dtype=jnp.float32, dot_general=precision.bf16_dot_general,
+                        **kwargs)
+    return nn.Dense(width, dtype=dtype, **kwargs)
 
 
 class SharedMLP(nn.Module):
@@ -74,9 +90,10 @@ class SharedMLP(nn.Module):
             if fold:
                 x = _folded_dense_bn(x, self.variables, i, self.dtype)
             else:
-                x = nn.Dense(width, dtype=self.dtype, name=f"Dense_{i}")(x)
+                x = _dense(width, self.dtype, train, name=f"Dense_{i}")(x)
                 x = nn.BatchNorm(use_running_average=not train, momentum=self.momentum,
-                                 dtype=self.dtype, name=f"BatchNorm_{i}")(x)
+                                 dtype=_activation_dtype(self.dtype, train),
+                                 name=f"BatchNorm_{i}")(x)
             if self.last_activation or i < last:
                 x = nn.relu(x)
         return jnp.max(x, axis=-2) if self.pool_max else x
@@ -140,10 +157,10 @@ def _pooled_dense_bn_train(x: jnp.ndarray, dense: tuple[jnp.ndarray, jnp.ndarray
     var_z = jnp.maximum(jnp.sum(kernel * (cov_x @ kernel), axis=0), 0.0)
     bn.update(mean_z, var_z)
     gain = bn.scale * jax.lax.rsqrt(var_z + 1e-5)
-    extreme = pooling.extreme_over_points(x.astype(dtype), kernel.astype(dtype), gain >= 0,
-                                          pooling.POOL_CHUNK).astype(stats_dtype)
+    extreme = pooling.extreme_over_points(x, kernel, gain >= 0, pooling.POOL_CHUNK,
+                                          dtype).astype(stats_dtype)
     y = (extreme + bias - mean_z) * gain + bn.bias
-    return (nn.relu(y) if relu else y).astype(dtype)
+    return (nn.relu(y) if relu else y).astype(stats_dtype)  # float32, as training keeps
 
 
 def _folded_dense_bn(x: jnp.ndarray, variables: Any, i: int, dtype: Any) -> jnp.ndarray:
@@ -238,13 +255,15 @@ class PlaneClassifier(nn.Module):
             h = _dot(point_feats, p["point_in"]["kernel"] * scale, dtype) + per_patch[..., None, :]
             h = nn.relu(h).astype(dtype)
         else:
-            h = (nn.Dense(width, dtype=dtype, name="point_in")(point_feats)
-                 + nn.Dense(width, use_bias=False, dtype=dtype, name="global_in")(global_feat)[
+            h = (_dense(width, dtype, train, name="point_in")(point_feats)
+                 + _dense(width, dtype, train, use_bias=False, name="global_in")(global_feat)[
                      ..., None, :])
             h = nn.relu(nn.BatchNorm(use_running_average=not train, momentum=c.bn_momentum,
-                                     dtype=dtype, name="BatchNorm_0")(h))
+                                     dtype=_activation_dtype(dtype, train),
+                                     name="BatchNorm_0")(h))
         h = SharedMLP(tuple(rest), dtype, c.bn_momentum)(h, train)
-        return nn.Dense(1, dtype=dtype, name="logit")(h)[..., 0].astype(jnp.float32)
+        return nn.Dense(1, dtype=_activation_dtype(dtype, train), name="logit")(h)[
+            ..., 0].astype(jnp.float32)
 
 
 class SingleScaleNet(nn.Module):

@@ -11,6 +11,7 @@ on it; `chunked` also runs inference in cache-sized chunks (`nets.apply(chunk_si
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -35,17 +36,20 @@ def chunked(fn, chunk: int, *arrays):
     return jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:])[:batch], out)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
 def extreme_over_points(x: jnp.ndarray, kernel: jnp.ndarray, take_max: jnp.ndarray,
-                        chunk: int) -> jnp.ndarray:
+                        chunk: int, product_dtype: Any = jnp.float32) -> jnp.ndarray:
     """max_k (where take_max) or min_k (elsewhere) of x @ kernel: x (B, K, C), kernel (C, W),
-    take_max (W,) bool (not differentiated) -> (B, W)."""
-    return _extreme_and_rows(x, kernel, take_max, chunk)[0]
+    take_max (W,) bool (not differentiated) -> (B, W) float32. The product's operands are
+    rounded to `product_dtype` (bfloat16: bf16 x bf16 -> float32); the gradient is x's dtype."""
+    return _extreme_and_rows(x, kernel, take_max, chunk, product_dtype)[0]
 
 
-def _extreme_and_rows(x, kernel, take_max, chunk):
+def _extreme_and_rows(x, kernel, take_max, chunk, product_dtype):
+    kernel = kernel.astype(product_dtype)
+
     def block(xb):
-        z = xb @ kernel
+        z = jnp.dot(xb.astype(product_dtype), kernel, preferred_element_type=jnp.float32)
         extreme = jnp.where(take_max, z.max(1), z.min(1))
         # The first row holding it, as a plain min-reduction: XLA:CPU's variadic
         # argmax/argmin reductions are several times slower than the matmul itself.
@@ -56,15 +60,15 @@ def _extreme_and_rows(x, kernel, take_max, chunk):
     return chunked(block, chunk, x)
 
 
-def _extreme_fwd(x, kernel, take_max, chunk):
-    extreme, rows = _extreme_and_rows(x, kernel, take_max, chunk)
+def _extreme_fwd(x, kernel, take_max, chunk, product_dtype):
+    extreme, rows = _extreme_and_rows(x, kernel, take_max, chunk, product_dtype)
     return extreme, (x, kernel, take_max, rows)
 
 
-def _extreme_bwd(chunk, residuals, grad):
+def _extreme_bwd(chunk, product_dtype, residuals, grad):
     """Only the extreme row of each (patch, channel) receives gradient: dW gathers those rows
     of x, dx scatter-adds g w_j into them; no (B, K, W) array is formed."""
-    del chunk
+    del chunk, product_dtype
     x, kernel, take_max, rows = residuals
     batch, k, c = x.shape
     flat_x = x.reshape(batch * k, c)

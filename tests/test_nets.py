@@ -1,5 +1,6 @@
 """The networks: sizes, invariances, identities and the multi-scale composition."""
 
+import dataclasses
 import re
 import types
 
@@ -114,6 +115,52 @@ def test_bfloat16_inference_products_accumulate_in_float32():
     # Only the classifier's 1-wide logit layer (a flax Dense, as in training) keeps bf16.
     assert {(dtype, shape.split(",")[-1]) for dtype, shape in outputs if dtype == "bf16"} <= {
         ("bf16", "1")}
+
+
+def _train_gradients(config, patches, batch):
+    variables = nets.init(jax.random.key(0), dataclasses.replace(config, dtype="float32"))
+
+    def loss_fn(params):
+        _, extras = nets.apply({"params": params, "batch_stats": variables["batch_stats"]},
+                               patches, config=config, train=True)
+        return multitask_loss(extras, batch)[0]
+
+    return jax.grad(loss_fn)(variables["params"])
+
+
+def test_bfloat16_training_is_float32_training_with_bf16_rounded_products():
+    """In training, bf16 means bf16 x bf16 -> f32 products forward and backward
+    (precision.bf16_matmul) with float32 activations: the gradient points where float32's
+    does, and no product has a bf16 output. (Per parameter the two differ by up to ~2x what
+    a 0.1% change of the patches does to float32's own gradient: max pooling's arg-max
+    rows move.)"""
+    config = tiny_model_config(dtype="bfloat16", scales=(0.02, 0.05))
+    rng = np.random.default_rng(8)
+    patches, normals = plane_patches(rng, 16, 2, config.num_points)
+    labels = (patches[..., 0] > 0).astype(np.float32)
+    batch = types.SimpleNamespace(normals=jnp.asarray(normals), plane_labels=jnp.asarray(labels))
+    patches = jnp.asarray(patches)
+    got = _train_gradients(config, patches, batch)
+    want = _train_gradients(dataclasses.replace(config, dtype="float32"), patches, batch)
+    got_flat, want_flat = (np.concatenate([np.ravel(a) for a in jax.tree.leaves(t)])
+                           for t in (got, want))
+    cosine = got_flat @ want_flat / np.linalg.norm(got_flat) / np.linalg.norm(want_flat)
+    assert 0.95 < cosine < 1.0 - 1e-6, cosine  # close, and not float32's: products rounded
+
+    variables = nets.init(jax.random.key(0), config)
+
+    def gradient(params):
+        return jax.grad(lambda p: multitask_loss(nets.apply(
+            {"params": p, "batch_stats": variables["batch_stats"]}, patches, config=config,
+            train=True)[1], batch)[0])(params)
+
+    text = jax.jit(gradient).lower(variables["params"]).as_text()
+    products = re.findall(r"stablehlo\.dot_general .*?: \(tensor<[^>]*x(\w+)>, "
+                          r"tensor<[^>]*x(\w+)>\) -> tensor<[^>]*x(\w+)>", text)
+    assert len(products) >= 30  # forward and backward
+    assert not [p for p in products if p[2] == "bf16"]
+    # The products of the per-point layers, forward and input gradient, are bf16 x bf16.
+    assert len([p for p in products if p[:2] == ("bf16", "bf16")]) >= 20
 
 
 def test_overfits_one_batch():
