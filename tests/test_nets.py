@@ -125,7 +125,7 @@ def _train_gradients(config, patches, batch):
                                patches, config=config, train=True)
         return multitask_loss(extras, batch)[0]
 
-    return jax.grad(loss_fn)(variables["params"])
+    return jax.jit(jax.grad(loss_fn))(variables["params"])
 
 
 def test_bfloat16_training_is_float32_training_with_bf16_rounded_products():
