@@ -87,6 +87,13 @@ class SharedMLP(nn.Module):
                     x, _DenseParams(width, name=f"Dense_{i}")(x.shape[-1]),
                     _BatchNormParams(width, self.momentum, name=f"BatchNorm_{i}"),
                     dtype=self.dtype, relu=self.last_activation)
+            if fold and self.pool_max and i == last:
+                # max_k (x_k W + b) = max_k (x_k W) + b, and ReLU and rounding commute with
+                # the max (all monotone): they act on the (B, W) maximum instead of on the
+                # (B, K, W) products (bit-identical; the widest activation's epilogue).
+                kernel, bias = _folded_affine(self.variables, i)
+                x = jnp.max(_dot(x, kernel, self.dtype), axis=-2) + bias
+                return (nn.relu(x) if self.last_activation else x).astype(self.dtype)
             if fold:
                 x = _folded_dense_bn(x, self.variables, i, self.dtype)
             else:
@@ -163,20 +170,25 @@ def _pooled_dense_bn_train(x: jnp.ndarray, dense: tuple[jnp.ndarray, jnp.ndarray
     return (nn.relu(y) if relu else y).astype(stats_dtype)  # float32, as training keeps
 
 
-def _folded_dense_bn(x: jnp.ndarray, variables: Any, i: int, dtype: Any) -> jnp.ndarray:
-    """Dense_i then BatchNorm_i (running statistics) as one affine map: (..., C) -> (..., W).
-
-    BN(xW + b) = x (W s) + (b - mean) s + beta with s = gamma / sqrt(var + eps), computed
-    in float32 from the variables of `SharedMLP` (flax's default eps, 1e-5). The product
-    takes `dtype` inputs and accumulates and adds the bias in float32 (`_dot`), then
-    rounds to `dtype`.
-    """
+def _folded_affine(variables: Any, i: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Dense_i then BatchNorm_i (running statistics) of `SharedMLP`'s variables as one affine
+    map (kernel (C, W), bias (W,)), float32: BN(xW + b) = x (W s) + (b - mean) s + beta with
+    s = gamma / sqrt(var + eps) (flax's default eps, 1e-5)."""
     dense = variables["params"][f"Dense_{i}"]
     bn_params = variables["params"][f"BatchNorm_{i}"]
     stats = variables["batch_stats"][f"BatchNorm_{i}"]
     scale = bn_params["scale"] * jax.lax.rsqrt(stats["var"] + 1e-5)
-    bias = (dense["bias"] - stats["mean"]) * scale + bn_params["bias"]
-    return (_dot(x, dense["kernel"] * scale, dtype) + bias).astype(dtype)
+    return dense["kernel"] * scale, (dense["bias"] - stats["mean"]) * scale + bn_params["bias"]
+
+
+def _folded_dense_bn(x: jnp.ndarray, variables: Any, i: int, dtype: Any) -> jnp.ndarray:
+    """Dense_i then BatchNorm_i (running statistics) as one affine map: (..., C) -> (..., W).
+
+    The product takes `dtype` inputs and accumulates and adds the bias in float32 (`_dot`),
+    then rounds to `dtype`.
+    """
+    kernel, bias = _folded_affine(variables, i)
+    return (_dot(x, kernel, dtype) + bias).astype(dtype)
 
 
 def _dot(x: jnp.ndarray, kernel: jnp.ndarray, dtype: Any) -> jnp.ndarray:

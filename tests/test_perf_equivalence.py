@@ -63,6 +63,24 @@ def test_folded_shared_mlp_equals_unfolded(last_activation):
     jax.tree.map(lambda u, v: np.testing.assert_array_equal(np.asarray(u), np.asarray(v)), ua, ub)
 
 
+@pytest.mark.parametrize("last_activation", [True, False])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_folded_pooled_layer_is_the_max_of_the_per_point_layer(last_activation, dtype):
+    """In inference the pooled layer adds its bias and applies ReLU after the max over points
+    (nets.SharedMLP): bit-identical to the max of the per-point layer's outputs."""
+    x = jnp.asarray(np.random.default_rng(2).normal(size=(4, 32, 3)), jnp.float32)
+    pooled = nets.SharedMLP((16, 24), dtype, last_activation=last_activation, pool_max=True)
+    per_point = nets.SharedMLP((16, 24), dtype, last_activation=last_activation)
+    variables = _random_stats(pooled.init(jax.random.key(0), x, False), seed=3)
+    got = jax.jit(lambda v, x: pooled.apply(v, x, False))(variables, x)
+    want = jnp.max(jax.jit(lambda v, x: per_point.apply(v, x, False))(variables, x), axis=-2)
+    assert got.shape == (4, 24) and got.dtype == dtype
+    np.testing.assert_array_equal(np.asarray(got, np.float32), np.asarray(want, np.float32))
+    ref_np = _numpy_mlp(variables, np.asarray(x, np.float64), 2, last_activation).max(axis=-2)
+    tolerance = 1e-5 if dtype == jnp.float32 else 0.05
+    np.testing.assert_allclose(np.asarray(got, np.float32), ref_np, atol=tolerance, rtol=tolerance)
+
+
 def test_folding_keeps_the_parameter_tree():
     x = jnp.zeros((2, 5, 3), jnp.float32)
     a = nets.SharedMLP((4, 6)).init(jax.random.key(0), x, False)
