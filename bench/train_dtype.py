@@ -36,15 +36,21 @@ DTYPES = ("float32", "bfloat16")
 
 
 def compiled_step(name: str, dtype: str):
-    """(compiled step, state, batch, batch size, textbook float32 flops per patch)."""
+    """(compiled step, state, batch, batch size) of one config in one dtype."""
     config = throughput.make_config(name, dtype=dtype)
     batch_size = config.train.batch_size
     state = create_train_state(config, jax.random.key(0))
     batch = throughput.random_batch(config, batch_size)
+    return make_train_step(config).lower(state, batch).compile(), state, batch, batch_size
+
+
+def textbook_flops_per_patch(name: str) -> float:
+    """XLA's flop count of the textbook float32 step, per patch (what the floor compares)."""
+    config = throughput.textbook(throughput.make_config(name, dtype="float32"))
+    state = create_train_state(config, jax.random.key(0))
+    batch = throughput.random_batch(config, config.train.batch_size)
     compiled = make_train_step(config).lower(state, batch).compile()
-    reference = throughput.textbook(throughput.make_config(name, dtype="float32"))
-    nominal = throughput.flops_of(make_train_step(reference).lower(state, batch).compile())
-    return compiled, state, batch, batch_size, nominal / batch_size
+    return throughput.flops_of(compiled) / config.train.batch_size
 
 
 def time_steps(compiled, state, batch, repeats: int):
@@ -72,6 +78,7 @@ def main() -> None:
     unknown = sorted(set(names) - set(throughput.CONFIGS))
     if unknown:
         p.error(f"unknown configs {unknown}; choose from {throughput.CONFIGS}")
+    flops = {n: textbook_flops_per_patch(n) for n in names}
     steps = {(n, d): list(compiled_step(n, d)) for n in names for d in DTYPES}
     results: dict[tuple[str, str], list[dict]] = {key: [] for key in steps}
     for round_ in range(args.rounds):
@@ -79,13 +86,14 @@ def main() -> None:
         print(json.dumps({"round": round_, "figure": "float32_floor_gflops",
                           "value": round(floor, 1)}), flush=True)
         for key, entry in steps.items():
-            compiled, state, batch, batch_size, flops = entry
+            compiled, state, batch, batch_size = entry
             wall, cpu, entry[1] = time_steps(compiled, state, batch, args.repeats)
             line = {"round": round_, "config": key[0], "dtype": key[1],
                     "patches_per_s": round(batch_size / wall, 1),
                     "patches_per_cpu_s": round(batch_size / cpu, 1),
-                    "fraction_of_floor": round(flops * batch_size / wall / 1e9 / floor, 3),
-                    "textbook_flops_per_patch": int(flops)}
+                    "fraction_of_floor": round(
+                        flops[key[0]] * batch_size / wall / 1e9 / floor, 3),
+                    "textbook_flops_per_patch": int(flops[key[0]])}
             results[key].append(line)
             print(json.dumps(line), flush=True)
     for (name, dtype), lines in results.items():

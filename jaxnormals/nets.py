@@ -25,10 +25,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnormals import pooling, precision
+from jaxnormals import pooling
 from jaxnormals.config import ModelConfig
 from jaxnormals.errors import InputError
 from jaxnormals.geometry import normalize, pca_frame, quaternion_to_matrix
+from jaxnormals.precision import bf16_dot_general, rounded_dot
 
 Variables = dict[str, Any]
 
@@ -45,10 +46,10 @@ def _activation_dtype(dtype: Any, train: bool) -> Any:
 
 def _dense(width: int, dtype: Any, train: bool, **kwargs) -> nn.Dense:
     """An nn.Dense computing in `dtype`; in bfloat16 training a float32 layer whose product
-    is bf16 x bf16 -> float32 forward and backward (`precision.bf16_dot_general`: XLA's own
+    is bf16 x bf16 -> float32 forward and backward (`bf16_dot_general`: XLA's own
     bf16 layer, bf16 out, was slower to train than float32)."""
     if train and dtype == jnp.bfloat16:
-        return nn.Dense(width, dtype=jnp.float32, dot_general=precision.bf16_dot_general,
+        return nn.Dense(width, dtype=jnp.float32, dot_general=bf16_dot_general,
                         **kwargs)
     return nn.Dense(width, dtype=dtype, **kwargs)
 
@@ -92,7 +93,7 @@ class SharedMLP(nn.Module):
                 # the max (all monotone): they act on the (B, W) maximum instead of on the
                 # (B, K, W) products (bit-identical; the widest activation's epilogue).
                 kernel, bias = _folded_affine(self.variables, i)
-                x = jnp.max(_dot(x, kernel, self.dtype), axis=-2) + bias
+                x = jnp.max(rounded_dot(x, kernel, self.dtype), axis=-2) + bias
                 return (nn.relu(x) if self.last_activation else x).astype(self.dtype)
             if fold:
                 x = _folded_dense_bn(x, self.variables, i, self.dtype)
@@ -184,21 +185,11 @@ def _folded_affine(variables: Any, i: int) -> tuple[jnp.ndarray, jnp.ndarray]:
 def _folded_dense_bn(x: jnp.ndarray, variables: Any, i: int, dtype: Any) -> jnp.ndarray:
     """Dense_i then BatchNorm_i (running statistics) as one affine map: (..., C) -> (..., W).
 
-    The product takes `dtype` inputs and accumulates and adds the bias in float32 (`_dot`),
-    then rounds to `dtype`.
+    The product takes `dtype` inputs and accumulates and adds the bias in float32
+    (`rounded_dot`), then rounds to `dtype`.
     """
     kernel, bias = _folded_affine(variables, i)
-    return (_dot(x, kernel, dtype) + bias).astype(dtype)
-
-
-def _dot(x: jnp.ndarray, kernel: jnp.ndarray, dtype: Any) -> jnp.ndarray:
-    """x (..., C) @ kernel (C, W) with both rounded to `dtype`, as a float32 (..., W).
-
-    For bfloat16 this is also the fast product on the CPU: XLA's bf16 x bf16 -> bf16 dot
-    did 74-80 GFLOP per CPU-second on the network's (32000, 128) x (128, 256), bf16 x
-    bf16 -> f32 269-273 (AMX; `bench/xla_cpu_flags.py`, `bench/README.md`).
-    """
-    return jnp.dot(x.astype(dtype), kernel.astype(dtype), preferred_element_type=jnp.float32)
+    return (rounded_dot(x, kernel, dtype) + bias).astype(dtype)
 
 
 class QuaternionTransformer(nn.Module):
@@ -263,8 +254,9 @@ class PlaneClassifier(nn.Module):
             p, stats = self.variables["params"], self.variables["batch_stats"]["BatchNorm_0"]
             scale = p["BatchNorm_0"]["scale"] * jax.lax.rsqrt(stats["var"] + 1e-5)
             shift = (p["point_in"]["bias"] - stats["mean"]) * scale + p["BatchNorm_0"]["bias"]
-            per_patch = _dot(global_feat, p["global_in"]["kernel"] * scale, dtype) + shift
-            h = _dot(point_feats, p["point_in"]["kernel"] * scale, dtype) + per_patch[..., None, :]
+            per_patch = rounded_dot(global_feat, p["global_in"]["kernel"] * scale, dtype) + shift
+            h = (rounded_dot(point_feats, p["point_in"]["kernel"] * scale, dtype)
+                 + per_patch[..., None, :])
             h = nn.relu(h).astype(dtype)
         else:
             h = (_dense(width, dtype, train, name="point_in")(point_feats)

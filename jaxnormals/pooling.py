@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxnormals import precision
+
 # Patches per step of the fused pooled layer's loop: a (4, 500, 1024) float32 block is 8 MB,
 # which stays in cache where 8 patches do not (the figure: bench/README.md).
 POOL_CHUNK = 4
@@ -49,7 +51,7 @@ def _extreme_and_rows(x, kernel, take_max, chunk, product_dtype):
     kernel = kernel.astype(product_dtype)
 
     def block(xb):
-        z = jnp.dot(xb.astype(product_dtype), kernel, preferred_element_type=jnp.float32)
+        z = precision.rounded_dot(xb, kernel, product_dtype)
         extreme = jnp.where(take_max, z.max(1), z.min(1))
         # The first row holding it, as a plain min-reduction: XLA:CPU's variadic
         # argmax/argmin reductions are several times slower than the matmul itself.

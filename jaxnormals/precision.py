@@ -1,6 +1,7 @@
 """bfloat16 products with float32 accumulation, forward and backward: mixed-precision training.
 
-    y = bf16_matmul(x, kernel)      # x (..., C), kernel (C, W) float32 -> (..., W) float32
+    y = rounded_dot(x, kernel, dtype)   # operands rounded to dtype, float32 (..., W) out
+    y = bf16_matmul(x, kernel)          # bf16 products with a bf16-laid-out gradient
     nn.Dense(width, dot_general=bf16_dot_general)   # the same inside a flax Dense
 
 Both operands are rounded to bfloat16 and the products accumulate in float32, as JAX's
@@ -25,6 +26,16 @@ import jax
 import jax.numpy as jnp
 
 
+def rounded_dot(x: jnp.ndarray, kernel: jnp.ndarray, dtype: Any) -> jnp.ndarray:
+    """x (..., C) @ kernel (C, W) with both rounded to `dtype`, as a float32 (..., W).
+
+    For bfloat16 this is also the fast product on the CPU: XLA's bf16 x bf16 -> bf16 dot
+    did 74-80 GFLOP per CPU-second on the network's (32000, 128) x (128, 256), bf16 x
+    bf16 -> f32 269-273 (AMX; `bench/xla_cpu_flags.py`, `bench/README.md`).
+    """
+    return jnp.dot(x.astype(dtype), kernel.astype(dtype), preferred_element_type=jnp.float32)
+
+
 def _transposed_in_memory(a: jnp.ndarray) -> jnp.ndarray:
     """a.T of a 2-D array as a row-major copy. The barrier keeps XLA from folding the
     transpose back into the product's dimension numbers (which sends it to float32)."""
@@ -34,8 +45,7 @@ def _transposed_in_memory(a: jnp.ndarray) -> jnp.ndarray:
 @jax.custom_vjp
 def bf16_matmul(x: jnp.ndarray, kernel: jnp.ndarray) -> jnp.ndarray:
     """x (..., C) @ kernel (C, W) on bfloat16-rounded operands, float32 result (..., W)."""
-    return jnp.dot(x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16),
-                   preferred_element_type=jnp.float32)
+    return rounded_dot(x, kernel, jnp.bfloat16)
 
 
 def _forward(x, kernel):
@@ -46,7 +56,7 @@ def _backward(residuals, ct):
     x, kernel = residuals
     flat_ct = ct.reshape(-1, ct.shape[-1])
     kernel_t = _transposed_in_memory(kernel.astype(jnp.bfloat16))  # (W, C)
-    dx = jnp.dot(flat_ct.astype(jnp.bfloat16), kernel_t, preferred_element_type=jnp.float32)
+    dx = rounded_dot(flat_ct, kernel_t, jnp.bfloat16)
     dkernel = jax.lax.dot_general(x.reshape(-1, x.shape[-1]).astype(jnp.float32),
                                   flat_ct.astype(jnp.float32), (((0,), (0,)), ((), ())))
     return dx.reshape(x.shape).astype(x.dtype), dkernel.astype(kernel.dtype)
