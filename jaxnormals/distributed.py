@@ -145,7 +145,9 @@ def gather_rows(local: np.ndarray) -> np.ndarray:
     if most == 0 or width == 0:
         return np.zeros((int(counts.sum()), *local.shape[1:]), local.dtype)
     raw = np.zeros((most, width), np.uint8)
-    raw[:local.shape[0]] = local.reshape(local.shape[0], -1).view(np.uint8)
+    # explicit width: reshape(0, -1) of an empty share would raise
+    raw[:local.shape[0]] = local.reshape(local.shape[0], width // local.dtype.itemsize
+                                         ).view(np.uint8)
     every = np.asarray(multihost_utils.process_allgather(raw))  # (P, most, width)
     joined = np.concatenate([every[p, :c] for p, c in enumerate(counts)])
     return np.ascontiguousarray(joined).view(local.dtype).reshape(-1, *local.shape[1:])
