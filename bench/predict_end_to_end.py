@@ -90,7 +90,7 @@ def main() -> None:
         from jaxnormals import predict
 
         model = predict.resolve_model(None if args.ckpt == "default" else args.ckpt)
-        full = predict.predict_normals(model, pts, check, fast_variation=0.0)
+        full = predict.predict_normals(model, pts, check, fast_variation=0.0, share_angle=0.0)
         record["full_rmse_deg"] = round(_rmse(full, truth[check]), 3)
         record["fast_vs_full_rmse_deg"] = round(_rmse(normals[check], full), 3)
     record["cpus"] = os.cpu_count()

@@ -77,7 +77,8 @@ def main() -> None:
         query = cloud.pidx[:args.points]
         truth = cloud.normals[query]
         network.append(_angles(predict.predict_normals(model, cloud.points, query,
-                                                       fast_variation=0.0), truth))
+                                                       fast_variation=0.0, share_angle=0.0),
+                               truth))
         for k, normals_out, variation_out in ((inference.fast_neighbours, fast, fast_var),
                                               (wide_k, wide, wide_var)):
             normals, variation = baselines.pca_with_variation(

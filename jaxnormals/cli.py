@@ -67,11 +67,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast-variation", type=flags.finite_float, default=None, metavar="T",
                    help="the fast path's surface-variation threshold: PCA normals where a "
                         "16-point neighbourhood is flatter than T, the network elsewhere; 0 "
-                        "runs the network everywhere (default: the model's)")
+                        "turns it off (and --share-angle 0 too: the network everywhere; "
+                        "default: the model's)")
     p.add_argument("--wide-variation", type=flags.finite_float, default=None, metavar="T",
                    help="the fast path's wide tier: of the rest, PCA normals where a wide "
                         "neighbourhood (the model's, 512 points) is flatter than T (noisy, "
                         "dense scans); 0 turns it off (default: the model's)")
+    p.add_argument("--share-angle", type=flags.finite_float, default=None, metavar="DEG",
+                   help="the shared tier (knn models, dense queries): the network at every "
+                        "other point, and its normals' mean at the points between where they "
+                        "agree within DEG degrees; 0 turns it off (default: the model's)")
     p.add_argument("--dtype", choices=INFERENCE_DTYPES, default=None,
                    help="the network's compute dtype: auto = bfloat16 where matmuls in it are "
                         "fast (GPU, a CPU with AMX or AVX512-BF16), else float32 (default: "
@@ -167,7 +172,9 @@ def _predict(args: argparse.Namespace) -> None:
             print(f"{summary['input']}: patches {hood['rule']} (median radius "
                   f"{', '.join(f'{r:.4g}' for r in hood['radii'])} in the cloud's units, "
                   f"{', '.join(map(str, hood['points']))} points); fast path on "
-                  f"{hood.get('fast_share', 0.0):.1%} of the points{_tier_shares(hood)}")
+                  f"{hood.get('fast_share', 0.0):.1%} of the points{_tier_shares(hood)}"
+                  + (f"; shared tier on {hood['shared_share']:.1%}"
+                     if hood.get("shared_share") else ""))
             print(f"{summary['output']}: {summary['points']} points, model "
                   f"{summary['model']} ({_trained_patches(summary)}), "
                   f"{summary['seconds']:.1f} s, {summary['points_per_second']:.0f} points/s",
@@ -178,7 +185,7 @@ def _predict(args: argparse.Namespace) -> None:
         orient=args.orient, viewpoint=args.viewpoint, k=args.k, batch_size=args.batch_size,
         seed=args.seed, chunk_size=args.chunk_size, radius=args.radius,
         neighbours=args.neighbours, fast_variation=args.fast_variation,
-        wide_variation=args.wide_variation, dtype=args.dtype,
+        wide_variation=args.wide_variation, share_angle=args.share_angle, dtype=args.dtype,
         progress=not (args.no_progress or args.quiet), report=report)
 
 

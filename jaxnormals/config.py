@@ -182,8 +182,8 @@ class InferenceConfig:
 
     # The fast path: points whose fast_neighbours-point neighbourhood has a surface variation
     # l0 / (l0 + l1 + l2) below this get the PCA normal of that neighbourhood instead of the
-    # network's (flat, clean regions; baselines.pca_with_variation). 0 = the network
-    # everywhere.
+    # network's (flat, clean regions; baselines.pca_with_variation). 0 = off (with
+    # share_angle 0 too, the network everywhere).
     fast_variation: float = 0.0
     fast_neighbours: int = 16
     # Its wide tier, for noisy dense clouds where every small neighbourhood looks rough: of the
@@ -192,6 +192,16 @@ class InferenceConfig:
     # over many points). 0 = off; fast_variation = 0 turns both tiers off.
     wide_variation: float = 0.0
     wide_neighbours: int = 512
+    # The shared tier (knn models; inference.sharing): of the points the fast path leaves,
+    # the network runs at every share_stride-th in space (the anchors); a point with at least
+    # share_min_anchors anchors among its share_neighbours nearest cloud points, all within
+    # share_angle degrees of their mean, takes that mean; the rest go to the network. Dense
+    # queries only (a whole cloud): a sparse query has no anchors near its points.
+    # 0 = off.
+    share_angle: float = 0.0
+    share_stride: int = 4
+    share_neighbours: int = 48
+    share_min_anchors: int = 6
     # The network's compute dtype in prediction: "model" (model.dtype), "float32",
     # "bfloat16", or "auto": bfloat16 where the hardware has fast bf16 matmuls (a GPU or TPU,
     # a CPU with AMX or AVX512-BF16), else float32 (inference.prediction.compute_dtype).
@@ -275,6 +285,15 @@ def validate(config: Config) -> Config:
         if getattr(config.inference, field) < 3:
             raise ConfigError(f"inference.{field} must be >= 3, got "
                               f"{getattr(config.inference, field)}")
+    i = config.inference
+    if not 0 <= i.share_angle < 90:
+        raise ConfigError(f"inference.share_angle must be in [0, 90) degrees (0 = off), got "
+                          f"{i.share_angle}")
+    if i.share_stride < 2 or i.share_neighbours < 1 or not 1 <= i.share_min_anchors <= \
+            i.share_neighbours:
+        raise ConfigError(f"inference.share_stride must be >= 2, share_neighbours >= 1 and "
+                          f"share_min_anchors in [1, share_neighbours], got {i.share_stride}, "
+                          f"{i.share_neighbours}, {i.share_min_anchors}")
     if t.init_from and len(t.init_from) not in (1, len(m.scales)):
         raise ConfigError(
             f"train.init_from names {len(t.init_from)} runs but model.scales has "

@@ -135,14 +135,16 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
                   batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
                   chunk_size: int | None = 100_000, radius: float | None = None,
                   neighbours: int | None = None, fast_variation: float | None = None,
-                  wide_variation: float | None = None, dtype: str | None = None,
-                  progress: bool = False, report: Callable[[dict[str, Any]], None] | None = None
+                  wide_variation: float | None = None, share_angle: float | None = None,
+                  dtype: str | None = None, progress: bool = False,
+                  report: Callable[[dict[str, Any]], None] | None = None
                   ) -> list[dict[str, Any]]:
     """Predicts the normals of many clouds with one model, each written as input + normals.
 
     Every path and argument is checked first (`io.plan_outputs`: inputs exist and are
     readable formats, outputs writable and never an input; then `k`, `viewpoint`,
-    `columns`, `radius`, `neighbours`, `fast_variation`, `wide_variation`, `dtype`), then the
+    `columns`, `radius`, `neighbours`, `fast_variation`, `wide_variation`, `share_angle`,
+    `dtype`), then the
     model is loaded once (and `scales` checked), then each cloud is read, predicted and
     written (atomically) in turn. An error stops at that cloud: the clouds before it are
     written, nothing of it or after it.
@@ -165,13 +167,13 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
       columns: the name of every column of text/``.npy`` inputs (see `io.read_cloud`).
       orient, viewpoint, k: see `orient_normals`.
       batch_size, seed, chunk_size, radius, neighbours, fast_variation, wide_variation,
-        dtype, progress: see `predict_normals`.
+        share_angle, dtype, progress: see `predict_normals`.
       report: called with each cloud's summary as soon as it is written.
     Returns:
       one summary dict per cloud: input, output, points, model, scales, neighbours (a knn
       model's trained counts, else []), seconds, points_per_second, neighbourhood
       (`neighbourhood_summary`: the rule, radii and patch sizes used, warnings, and the
-      fast path's fast_share, fast_tiers, fast_shares).
+      fast path's fast_share, fast_tiers, fast_shares, and the shared tier's shared_share).
     Raises:
       InputError: a bad path or argument, unreadable/invalid input, mismatched scales.
       CheckpointError: no such model.
@@ -179,7 +181,7 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
     jobs = io.plan_outputs(inputs, output)
     check_orientation_args(viewpoint=viewpoint, k=k)
     check_patch_overrides(radius=radius, neighbours=neighbours, fast_variation=fast_variation,
-                          wide_variation=wide_variation, dtype=dtype)
+                          wide_variation=wide_variation, share_angle=share_angle, dtype=dtype)
     if columns is not None:
         columns = io.check_column_names(columns, source="--columns")
         other = next((src for src, _ in jobs
@@ -204,7 +206,8 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
                 m, src, dst, columns=columns, orient=orient, viewpoint=viewpoint, k=k,
                 batch_size=batch_size, seed=seed, chunk_size=chunk_size, radius=radius,
                 neighbours=neighbours, fast_variation=fast_variation,
-                wide_variation=wide_variation, dtype=dtype, progress=progress and main,
+                wide_variation=wide_variation, share_angle=share_angle, dtype=dtype,
+                progress=progress and main,
                 across_processes=processes > 1 and not split_files,
                 write=main or split_files)
         except Exception as e:  # noqa: BLE001 - raised below, once every process knows
@@ -230,8 +233,8 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
 
 
 def _predict_one(m: Model, src, dst, *, columns, orient, viewpoint, k, batch_size, seed,
-                 chunk_size, radius, neighbours, fast_variation, wide_variation, dtype,
-                 progress, across_processes, write) -> dict[str, Any]:
+                 chunk_size, radius, neighbours, fast_variation, wide_variation, share_angle,
+                 dtype, progress, across_processes, write) -> dict[str, Any]:
     """Reads, predicts, orients and (when `write`) writes one cloud; returns its summary."""
     cloud = io.read_cloud(src, columns=columns)
     start = time.perf_counter()
@@ -239,8 +242,8 @@ def _predict_one(m: Model, src, dst, *, columns, orient, viewpoint, k, batch_siz
     normals = predict_normals(m, cloud.points, batch_size=batch_size, seed=seed,
                               chunk_size=chunk_size, radius=radius, neighbours=neighbours,
                               fast_variation=fast_variation,
-                              wide_variation=wide_variation, dtype=dtype,
-                              progress=progress, name=src,
+                              wide_variation=wide_variation, share_angle=share_angle,
+                              dtype=dtype, progress=progress, name=src,
                               summary=used, across_processes=across_processes)
     if write:  # a process that does not write skips the orientation too
         normals = orient_normals(cloud.points, normals, orient=orient, viewpoint=viewpoint,
@@ -287,8 +290,8 @@ def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, 
                  batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
                  chunk_size: int | None = 100_000, radius: float | None = None,
                  neighbours: int | None = None, fast_variation: float | None = None,
-                 wide_variation: float | None = None, dtype: str | None = None,
-                 progress: bool = False) -> dict[str, Any]:
+                 wide_variation: float | None = None, share_angle: float | None = None,
+                 dtype: str | None = None, progress: bool = False) -> dict[str, Any]:
     """Reads a cloud, predicts its normals and writes the cloud with them.
 
     The output is the input plus normals (`io.save_cloud`): every PLY property, element
@@ -301,7 +304,8 @@ def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, 
       input_path: the cloud to read.
       output_path: the file to write, or an existing folder (the input's name there).
       model, scales, columns, orient, viewpoint, k, batch_size, seed, chunk_size, radius,
-        neighbours, fast_variation, wide_variation, dtype, progress: see `predict_files`.
+        neighbours, fast_variation, wide_variation, share_angle, dtype, progress: see
+        `predict_files`.
     Returns:
       a summary dict: input, output, points, model, scales, seconds, points_per_second,
       neighbourhood (`neighbourhood_summary`: the rule, radii and patch sizes used,
@@ -314,4 +318,5 @@ def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, 
                          columns=columns, orient=orient, viewpoint=viewpoint, k=k,
                          batch_size=batch_size, seed=seed, chunk_size=chunk_size,
                          radius=radius, neighbours=neighbours, fast_variation=fast_variation,
-                         wide_variation=wide_variation, dtype=dtype, progress=progress)[0]
+                         wide_variation=wide_variation, share_angle=share_angle, dtype=dtype,
+                         progress=progress)[0]

@@ -80,7 +80,10 @@ train knn2 --init-from $RUNS/knn1 --set model.neighbourhood=knn --set model.neig
 THRESHOLD=$(python bench/tune_fast_path.py --ckpt $RUNS/knn2 --data $DATA/varied "${TUNE_SET[@]}" \
     | tail -1 | python -c "import json, sys; print(json.load(sys.stdin)['chosen_threshold'])")
 # Prediction computes in bfloat16 where the hardware's bf16 matmuls are fast (inference.dtype
-# auto: a GPU, a CPU with AMX or AVX512-BF16), float32 elsewhere.
+# auto: a GPU, a CPU with AMX or AVX512-BF16), float32 elsewhere. The shared tier's angle (20
+# degrees, with the config's stride 4, 48 neighbours, 6 anchors) was chosen on validation by
+# `bench/tune_shared_tier.py` (whole-cloud predictions of every validation point: about 40
+# minutes here, so not re-run by this recipe; bench/README.md, "The shared tier").
 jaxnormals export $RUNS/knn2 -o "$SHIPPED" --set inference.fast_variation=$THRESHOLD \
-    --set inference.dtype=auto
+    --set inference.dtype=auto --set inference.share_angle=20
 echo "shipped: $SHIPPED (fast path threshold $THRESHOLD)"

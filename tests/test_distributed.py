@@ -185,7 +185,9 @@ def printed(proc: subprocess.CompletedProcess) -> list[str]:
 
 @pytest.mark.parametrize("extra", [
     ["--fast-variation", "0.01", "--wide-variation", "0.05"],
-    pytest.param(["--neighbours", "40"], marks=pytest.mark.slow)], ids=["bbox-fast", "knn"])
+    ["--neighbours", "40", "--fast-variation", "0", "--share-angle", "20"],
+    pytest.param(["--neighbours", "40"], marks=pytest.mark.slow)],
+    ids=["bbox-fast", "knn-shared", "knn"])
 def test_two_processes_predict_one_cloud_as_one_process(exported, tmp_path, extra, capsys):
     cloud = tmp_path / "cloud.xyz"
     np.savetxt(cloud, flat_and_curved(1331), fmt="%.6f")  # uneven shares, several blocks
@@ -203,6 +205,8 @@ def test_two_processes_predict_one_cloud_as_one_process(exported, tmp_path, extr
     assert printed(two[1]) == []
     assert len(printed(two[0])) == len(one) == 2
     assert "1331 points" in printed(two[0])[1]
+    if "--share-angle" in extra:  # the tier ran: its anchors and shares cross processes
+        assert "; shared tier on " in printed(two[0])[0]
 
 
 def test_two_processes_share_many_files_as_one_process(exported, tmp_path, capsys):

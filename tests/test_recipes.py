@@ -100,14 +100,15 @@ def test_from_scratch_starts_stage_9_from_the_bbox_recipe(tmp_path):
 
 def test_the_shipped_export_writes_the_tuned_threshold_and_leaves_the_wide_tier_off(tmp_path):
     """Stage 10's export sets the first tier's threshold to what its tuning run printed (the
-    stub prints 0.03) and the compute dtype, as the shipped config has them; the wide tier
-    stays off."""
+    stub prints 0.03), the compute dtype and the shared tier's angle, as the shipped config
+    has them; the wide tier stays off."""
     from jaxnormals import config as config_lib
 
     cmds = dry_run(tmp_path, ROOT / "recipes" / "shipped.sh")
     export = [c for c in cmds if c[:2] == ["jaxnormals", "export"]][-1]
     sets = [export[i + 1] for i, word in enumerate(export) if word == "--set"]
-    assert sets == ["inference.fast_variation=0.03", "inference.dtype=auto"]
+    assert sets == ["inference.fast_variation=0.03", "inference.dtype=auto",
+                    "inference.share_angle=20"]
     built = config_lib.validate(config_lib.override(config_lib.Config(), sets))
     shipped = config_lib.load_json(ROOT / "jaxnormals/weights/default/config.json")
     assert built.inference == dataclasses.replace(shipped.inference, fast_variation=0.03)

@@ -16,6 +16,7 @@ from tqdm.auto import tqdm
 
 from jaxnormals import baselines, distributed
 from jaxnormals.checks import check_cloud, check_indices, check_int, check_patch_overrides
+from jaxnormals.inference import sharing
 from jaxnormals.inference.models import Model
 from jaxnormals.inference.prediction import BLOCK, DEFAULT_BATCH_SIZE, predict
 from jaxnormals.sampling import PatchSampler
@@ -133,8 +134,8 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
                     name: str | os.PathLike | None = None,
                     summary: dict[str, Any] | None = None,
                     fast_variation: float | None = None,
-                    wide_variation: float | None = None, dtype: str | None = None,
-                    across_processes: bool = False) -> np.ndarray:
+                    wide_variation: float | None = None, share_angle: float | None = None,
+                    dtype: str | None = None, across_processes: bool = False) -> np.ndarray:
     """Unoriented normals at `query_indices` of a cloud, in bounded memory.
 
     The query is processed `chunk_size` positions at a time (rounded up to a multiple of
@@ -147,8 +148,9 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
 
     With `across_processes` (a run started with `distributed.initialize`), every process
     calls this with the same cloud and arguments; each builds the sampler of the whole
-    cloud, runs the fast path on its share of the query and the network on its share of the
-    rest (BLOCK-aligned, with the blocks' own numbers), and the shares are gathered
+    cloud, runs the fast path on its share of the query and the network on its share of
+    each set of points left to it (BLOCK-aligned, with the blocks' own numbers; the shared
+    tier's anchors and remainders piece by piece), and the shares are gathered
     (`distributed.gather_rows`): every process returns the normals of the whole query,
     bit-identical to one process's (a patch depends on its block and seed only).
 
@@ -169,16 +171,19 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
       summary: a dict that receives `neighbourhood_summary` of the patches used,
         ``fast_share``, the fraction of the query given a fast-path normal,
         ``fast_tiers``, the tiers used ([k, threshold] pairs, see `fast_path_tiers`), and
-        ``fast_shares``, the fraction each tier took.
-      fast_variation: the fast path's threshold (see config.InferenceConfig; 0 = the
-        network everywhere, both tiers off), or None for the model's
+        ``fast_shares``, the fraction each tier took, and ``shared_share``, the fraction
+        given a neighbour's network normal by the shared tier.
+      fast_variation: the fast path's threshold (see config.InferenceConfig; 0 = both
+        tiers off; with `share_angle` 0 too, the network everywhere), or None for the model's
         ``config.inference.fast_variation``. Where the network runs, knn models give
         exactly the normals of the full network.
       wide_variation: the wide tier's threshold (0 = off), or None for the model's.
+      share_angle: the shared tier's angle in degrees (0 = off; see `inference.sharing` and
+        config.InferenceConfig), or None for the model's; knn models only.
       dtype: the network's compute dtype ("model", "float32", "bfloat16", "auto"; see
         `prediction.compute_dtype`), or None for the model's ``inference.dtype``.
       across_processes: split the work over every process of the run (see above); the
-        progress bar then counts this process's share.
+        progress bar then advances as each gathered piece arrives.
     Returns:
       (M, 3) float32 unit normals (sign arbitrary).
     Raises:
@@ -190,7 +195,8 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     check_int(seed, "seed", 0, name=name)
     inference = model.config.inference
     check_patch_overrides(radius=radius, neighbours=neighbours, fast_variation=fast_variation,
-                          wide_variation=wide_variation, dtype=dtype, name=name)
+                          wide_variation=wide_variation, share_angle=share_angle, dtype=dtype,
+                          name=name)
     sampler = model.sampler(points, radius=radius, neighbours=neighbours, name=name)
     if summary is not None:
         summary.update(neighbourhood_summary(sampler))
@@ -205,29 +211,62 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     out = np.empty((query.size, 3), dtype=np.float32)
     tiers = fast_path_tiers(inference, n, fast_variation=fast_variation,
                             wide_variation=wide_variation)
-    # One bar over the whole query (the fast path's points count as they are taken);
-    # across processes it counts this process's share of the network's points.
+    # One bar over the whole query: the fast path's and the shared tier's points count as
+    # they are given, the network's as they are computed (across processes: as each
+    # gathered piece arrives).
     bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=label or "predict",
                smoothing=0.05)
     taken, counts = classical_tiers(sampler.points, query, tiers, out, tree=sampler.tree,
                                     split=split, name=name, bar=None if split else bar)
+    if split:
+        bar.update(int(taken.sum()))
     positions = np.flatnonzero(~taken)
     if summary is not None:
         summary["fast_share"] = 1.0 - positions.size / query.size
         summary["fast_tiers"] = [list(t) for t in tiers]
         summary["fast_shares"] = [c / query.size for c in counts]
-    # The network's share: whole blocks of `positions`, numbered as in one process.
+    angle = inference.share_angle if share_angle is None else float(share_angle)
+
+    def network(rows: np.ndarray) -> np.ndarray:  # positions -> the network's normals
+        return _network(model, points, query, positions[rows], sampler, bar, split=split,
+                        chunk=chunk, batch_size=batch_size, seed=seed, name=label,
+                        dtype=dtype)
+
+    if angle > 0 and sampler.neighbours is not None and positions.size > 1:
+        # The shared tier (a knn patch depends on its centre alone, so the network's normals
+        # at the points it runs on are the full network's).
+        out[positions], shared = sharing.predict_shared(
+            sampler.points, sampler.tree, query[positions], network,
+            stride=inference.share_stride, neighbours=inference.share_neighbours,
+            min_anchors=inference.share_min_anchors, max_angle=angle, on_shared=bar.update)
+        shared_share = float(shared.sum()) / query.size
+    else:
+        out[positions] = network(np.arange(positions.size))
+        shared_share = 0.0
+    if summary is not None:
+        summary["shared_share"] = shared_share
+    bar.close()
+    return out
+
+
+def _network(model: Model, points: np.ndarray, query: np.ndarray, positions: np.ndarray,
+             sampler: PatchSampler, bar: tqdm, *, split: bool, chunk: int, batch_size: int,
+             seed: int, name: str | None, dtype: str | None) -> np.ndarray:
+    """The network's normals at ``query[positions]``, `chunk` positions per `predict` call,
+    advancing `bar`; with `split`, each process computes whole BLOCKs of its share
+    (numbered as in one process), the shares are gathered and the bar advances by all of
+    them. Returns (positions.size, 3) float32."""
     first, stop = distributed.process_rows(positions.size, align=BLOCK) if split else (
         0, positions.size)
-    if split:
-        bar.reset(total=stop - first)
     mine = np.empty((stop - first, 3), dtype=np.float32)
     for start in range(first, stop, chunk):
         part = np.arange(start, min(start + chunk, stop))
         mine[part - first] = predict(
             model, points, query[positions[part]], batch_size=batch_size, seed=seed,
-            progress=bar, name=label, block_start=start // BLOCK, sampler=sampler,
-            dtype=dtype).normals
-    out[positions] = distributed.gather_rows(mine) if split else mine
-    bar.close()
-    return out
+            progress=False if split else bar, name=name, block_start=start // BLOCK,
+            sampler=sampler, dtype=dtype).normals
+    if not split:
+        return mine
+    every = distributed.gather_rows(mine)
+    bar.update(positions.size)
+    return every

@@ -1,0 +1,129 @@
+"""Scores the shared tier's settings on whole-cloud predictions of a split.
+
+    python bench/tune_shared_tier.py --data data/varied --testset validationset_whitenoise.txt \\
+        --cache runs/share-cache --out bench/results/shared-tier-validation.jsonl
+
+The shared tier acts only where the query is dense (a point's near cloud points are queried
+too), so it is scored on predictions of every point of each cloud, not of its ``.pidx``
+subset. Per cloud: the network's normal at every point (the shipped model, the fast path off;
+cached in ``--cache`` as it costs minutes), the fast path's tiers as `predict_normals` runs
+them, and then, for every (stride, neighbours, min anchors, max angle) of the grid, exactly
+what `predict_normals` returns with those settings (knn patches depend on (seed, centre)
+alone, so the network's normals at the anchors and at the points left to it are the ones
+cached). Prints one JSON line per setting: the mean over clouds of the per-cloud angle RMSE
+(all points, and the ``.pidx`` points of the same whole-cloud prediction), its change against
+the default without the tier and against the network everywhere, and the share of points
+the network still runs on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jaxnormals import inference, io, metrics
+from jaxnormals.inference import sharing
+
+
+def network_normals(model, cloud, cache: Path | None) -> np.ndarray:
+    """The network's normals at every point (fast path and shared tier off), cached as
+    ``<name>.npy``."""
+    path = None if cache is None else cache / f"{cloud.name}.npy"
+    if path is not None and path.exists():
+        return np.load(path)
+    normals = inference.predict_normals(model, cloud.points, fast_variation=0.0,
+                                        share_angle=0.0)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, normals)
+    return normals
+
+
+def rmse(pred, truth, rows=None) -> float:
+    return metrics.rmse_deg(pred if rows is None else pred[rows],
+                            truth if rows is None else truth[rows])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--ckpt", default="default")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--testset", default="validationset_whitenoise.txt")
+    p.add_argument("--match", default="", help="only clouds whose name matches this regex")
+    p.add_argument("--cache", type=Path, default=None)
+    p.add_argument("--strides", default="2,3,4")
+    p.add_argument("--neighbours", default="8,16")
+    p.add_argument("--min-anchors", default="1,2")
+    p.add_argument("--max-angles", default="2,3,5,8,12")
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args()
+    model = inference.resolve_model(None if args.ckpt == "default" else args.ckpt)
+    names = [n for n in io.read_shape_list(args.data / args.testset)
+             if re.search(args.match, n)]
+    grid = list(itertools.product(*[[float(v) if "." in v else int(v) for v in a.split(",")]
+                                   for a in (args.strides, args.neighbours, args.min_anchors,
+                                             args.max_angles)]))
+    scores: dict[tuple, list] = {g: [] for g in grid}
+    base_rows = []
+    for i, name in enumerate(names):
+        start = time.perf_counter()
+        cloud = io.read_pcpnet_cloud(args.data, name, require_normals=True)
+        truth = cloud.normals
+        network = network_normals(model, cloud, args.cache)
+        sampler = model.sampler(cloud.points)
+        tree, query = sampler.tree, np.arange(len(cloud.points))
+        tiers = inference.fast_path_tiers(model.config.inference, len(query))
+        default = network.copy()
+        taken, _ = inference.classical_tiers(sampler.points, query, tiers, default, tree=tree)
+        pidx = cloud.pidx
+        base_rows.append((rmse(network, truth), rmse(default, truth),
+                          rmse(network, truth, pidx), rmse(default, truth, pidx),
+                          1.0 - taken.mean()))
+        positions = np.flatnonzero(~taken)
+        for stride in sorted({g[0] for g in grid}):
+            anchors = sharing.anchor_positions(tree, query[positions], stride)
+            is_anchor = np.zeros(positions.size, dtype=bool)
+            is_anchor[anchors] = True
+            rest = positions[~is_anchor]
+            for k in sorted({g[1] for g in grid}):
+                means, counts, min_cos = sharing.anchor_agreement(
+                    sampler.points, tree, query[rest], query[positions[anchors]],
+                    network[positions[anchors]], neighbours=k)
+                for (s, kk, a, angle) in grid:
+                    if (s, kk) != (stride, k):
+                        continue
+                    shared = (counts >= a) & (min_cos >= np.cos(np.radians(angle)))
+                    out = default.copy()
+                    out[rest[shared]] = means[shared]
+                    network_share = (positions.size - shared.sum()) / query.size
+                    scores[(s, kk, a, angle)].append(
+                        (rmse(out, truth), rmse(out, truth, pidx), network_share))
+        print(f"[{i + 1}/{len(names)}] {name}: {len(query)} points, "
+              f"{time.perf_counter() - start:.1f} s", flush=True)
+    base = np.mean(base_rows, axis=0)
+    lines = [{"setting": "network", "rmse": base[0], "rmse_pidx": base[2]},
+             {"setting": "default", "rmse": base[1], "rmse_pidx": base[3],
+              "network_share": base[4]}]
+    for g, rows in scores.items():
+        r = np.mean(rows, axis=0)
+        lines.append({"setting": dict(zip(("stride", "neighbours", "min_anchors", "max_angle"),
+                                          g, strict=True)),
+                      "rmse": r[0], "rmse_pidx": r[1], "network_share": r[2],
+                      "vs_default": r[0] / base[1] - 1, "vs_network": r[0] / base[0] - 1,
+                      "pidx_vs_default": r[1] / base[3] - 1})
+    text = "\n".join(json.dumps({k: round(v, 4) if isinstance(v, float) else v
+                                 for k, v in line.items()}) for line in lines)
+    print(text)
+    if args.out is not None:
+        args.out.write_text(json.dumps({"data": str(args.data), "testset": args.testset,
+                                        "match": args.match, "clouds": names}) + "\n" + text + "\n")
+
+
+if __name__ == "__main__":
+    main()

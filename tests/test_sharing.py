@@ -1,0 +1,154 @@
+"""The shared tier: the network at anchors, their agreeing mean at the points between."""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from jaxnormals import predict
+from jaxnormals.config import ConfigError, InferenceConfig, load_preset, validate
+from jaxnormals.errors import InputError
+from jaxnormals.inference import Model, random_model, sharing
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def _roof(n_side=60, seed=0):
+    """Two planes meeting at a 90-degree crease along x = 0 (z = |x|), jittered grid."""
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(np.linspace(-1, 1, 2 * n_side), np.linspace(-1, 1, n_side))
+    xy = np.column_stack([x.ravel(), y.ravel()]) + 1e-3 * rng.standard_normal((x.size, 2))
+    pts = np.column_stack([xy, np.abs(xy[:, 0])])
+    normals = np.column_stack([-np.sign(xy[:, 0]), np.zeros(len(xy)), np.ones(len(xy))])
+    return pts, normals / np.sqrt(2)
+
+
+def test_anchors_are_every_stride_th_point_and_spread_evenly():
+    rng = np.random.default_rng(0)
+    line = np.column_stack([np.arange(400.0), np.zeros(400), np.zeros(400)])
+    tree = cKDTree(line)
+    centres = rng.permutation(400)
+    anchors = sharing.anchor_positions(tree, centres, 4)
+    assert anchors.size == 100 and np.all(np.diff(anchors) > 0)
+    xs = np.sort(line[centres[anchors], 0])
+    # even at the scale of a tree leaf (16 points; the order inside a leaf is the tree's)
+    assert np.diff(xs).max() <= 3 * 4
+    windows = np.histogram(xs, bins=np.arange(0, 401, 16))[0]
+    assert windows.min() >= 2 and windows.max() <= 6
+    with pytest.raises(InputError, match="stride must be >= 2"):
+        sharing.anchor_positions(tree, centres, 1)
+
+
+def test_shared_normals_are_the_anchors_mean_and_a_crease_is_left_to_the_network():
+    pts, truth = _roof()
+    tree = cKDTree(pts)
+    query = np.arange(len(pts))
+    anchors = query[sharing.anchor_positions(tree, query, 2)]
+    rest = np.setdiff1d(query, anchors)
+    # unoriented: half the anchors' normals flipped; the mean must align them first
+    flips = np.where(np.random.default_rng(1).random(anchors.size) < 0.5, -1.0, 1.0)
+    normals, shared = sharing.share_from_anchors(
+        pts, tree, rest, anchors, truth[anchors] * flips[:, None], neighbours=16,
+        min_anchors=2, max_angle=5.0)
+    spacing = 2 / 119
+    crease = np.abs(pts[rest, 0]) < spacing
+    away = np.abs(pts[rest, 0]) > 4 * spacing
+    assert shared[away].mean() > 0.99
+    assert not shared[crease].any()
+    cosine = np.abs(np.sum(normals[shared] * truth[rest[shared]], axis=1))
+    assert cosine.min() > 1 - 1e-6
+    # at least min_anchors anchors near: none can have more than the neighbours looked at
+    _, none = sharing.share_from_anchors(pts, tree, rest, anchors, truth[anchors],
+                                         neighbours=16, min_anchors=17, max_angle=5.0)
+    assert not none.any()
+
+
+def test_a_sparse_query_has_no_anchors_near_its_points():
+    pts, truth = _roof()
+    tree = cKDTree(pts)
+    query = np.random.default_rng(2).choice(len(pts), size=len(pts) // 50, replace=False)
+    positions = sharing.anchor_positions(tree, query, 2)
+    rest = np.setdiff1d(query, query[positions])
+    _, shared = sharing.share_from_anchors(pts, tree, rest, query[positions],
+                                           truth[query[positions]], neighbours=16,
+                                           min_anchors=2, max_angle=45.0)
+    assert shared.mean() < 0.02
+
+
+def test_anchor_normals_must_match_the_anchors():
+    pts, truth = _roof(10)
+    tree = cKDTree(pts)
+    with pytest.raises(InputError, match=r"anchor_normals has shape \(5, 3\), expected \(4, 3\)"):
+        sharing.share_from_anchors(pts, tree, np.arange(10), np.arange(10, 14), truth[:5],
+                                   neighbours=8, min_anchors=1, max_angle=5.0)
+
+
+@pytest.fixture(scope="module")
+def tiny_knn():
+    m = random_model(load_preset(CONFIGS / "tiny.py"), seed=0)
+    mc = dataclasses.replace(m.config.model, neighbourhood="knn", neighbours=(48,))
+    return Model(dataclasses.replace(m.config, model=mc), m.variables, "knn")
+
+
+def _smooth_sheet(n=4000, seed=0):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-1, 1, (n, 2))
+    return np.column_stack([xy, 0.3 * np.sin(2 * xy[:, 0]) + 1e-3 * rng.standard_normal(n)])
+
+
+def test_predict_normals_runs_the_network_at_anchors_and_unshared_points(tiny_knn):
+    pts = _smooth_sheet()
+    full = predict.predict_normals(tiny_knn, pts, fast_variation=0.0, share_angle=0.0)
+    summary = {}
+    out = predict.predict_normals(tiny_knn, pts, fast_variation=0.0, share_angle=10.0,
+                                  summary=summary)
+    # what the tier must give, from the full network's normals alone
+    tree, query = cKDTree(pts), np.arange(len(pts))
+    tier = tiny_knn.config.inference
+    anchors = sharing.anchor_positions(tree, query, tier.share_stride)
+    rest = np.setdiff1d(query, anchors)
+    means, shared = sharing.share_from_anchors(
+        pts, tree, rest, anchors, full[anchors], neighbours=tier.share_neighbours,
+        min_anchors=tier.share_min_anchors, max_angle=10.0)
+    assert 0.2 < shared.mean() < 1.0
+    assert summary["shared_share"] == pytest.approx(shared.sum() / len(pts))
+    np.testing.assert_array_equal(out[anchors], full[anchors])
+    np.testing.assert_array_equal(out[rest[~shared]], full[rest[~shared]])
+    np.testing.assert_allclose(out[rest[shared]], means[shared], atol=1e-6)
+    # each shared normal is within the angle of the network's own normal there
+    cosine = np.abs(np.sum(out[rest[shared]] * full[rest[shared]], axis=1))
+    assert np.degrees(np.arccos(np.clip(cosine, 0, 1))).max() < 2 * 10.0
+
+
+def test_the_shared_tier_leaves_bbox_models_alone():
+    m = random_model(load_preset(CONFIGS / "tiny.py"), seed=0)
+    pts = _smooth_sheet(1500)
+    summary = {}
+    out = predict.predict_normals(m, pts, fast_variation=0.0, share_angle=10.0,
+                                  summary=summary)
+    np.testing.assert_array_equal(out, predict.predict_normals(m, pts, fast_variation=0.0))
+    assert summary["shared_share"] == 0.0
+
+
+def test_the_share_angle_is_checked(tiny_knn):
+    with pytest.raises(InputError, match=r"share_angle must be in \[0, 90\) degrees"):
+        predict.predict_normals(tiny_knn, _smooth_sheet(200), share_angle=90.0)
+    config = load_preset(CONFIGS / "tiny.py")
+    for bad in ({"share_angle": -1.0}, {"share_stride": 1}, {"share_min_anchors": 0},
+                {"share_min_anchors": 49}):
+        with pytest.raises(ConfigError, match="inference.share_"):
+            validate(dataclasses.replace(
+                config, inference=dataclasses.replace(InferenceConfig(), **bad)))
+
+
+def test_the_command_reports_the_shared_tier(tiny_knn, tmp_path, capsys):
+    from jaxnormals import cli
+
+    run = predict.export_model(tiny_knn, tmp_path / "run")
+    cloud = tmp_path / "sheet.xyz"
+    np.savetxt(cloud, _smooth_sheet(3000))
+    assert cli.main(["predict", str(cloud), "-o", str(tmp_path / "out.xyz"), "--ckpt", str(run),
+                     "--fast-variation", "0", "--share-angle", "10", "--no-progress"]) == 0
+    assert "; shared tier on " in capsys.readouterr().out
