@@ -152,3 +152,26 @@ def test_the_command_reports_the_shared_tier(tiny_knn, tmp_path, capsys):
     assert cli.main(["predict", str(cloud), "-o", str(tmp_path / "out.xyz"), "--ckpt", str(run),
                      "--fast-variation", "0", "--share-angle", "10", "--no-progress"]) == 0
     assert "; shared tier on " in capsys.readouterr().out
+
+
+def test_one_progress_bar_counts_every_point_once(tiny_knn, monkeypatch):
+    from tqdm.auto import tqdm
+
+    from jaxnormals.inference import clouds
+
+    closed = []
+
+    class Bar(tqdm):
+        def close(self):
+            closed.append((self.n, self.total))
+            super().close()
+
+    monkeypatch.setattr(clouds, "tqdm", Bar)
+    pts = _smooth_sheet(3000)
+    rough = pts[:, 0] > 0  # noisy there: the fast path takes the other half
+    pts[rough, 2] += 0.02 * np.random.default_rng(3).standard_normal(rough.sum())
+    summary = {}
+    predict.predict_normals(tiny_knn, pts, fast_variation=0.002, share_angle=10.0,
+                            progress=True, summary=summary)
+    assert 0 < summary["fast_share"] < 1 and summary["shared_share"] > 0  # all three count
+    assert closed[0] == (len(pts), len(pts))  # (tqdm may close again when collected)

@@ -19,6 +19,7 @@ the command all call it; `predict_normals` is its checked, chunked form for whol
     clouds       predict_normals (whole clouds: checks, overrides, fast path, chunks),
                  the fast path's tiers (fast_path_tiers, classical_tiers) and
                  neighbourhood_summary
+    sharing      the shared tier: the network at anchors, their agreeing mean between
 """
 
 from jaxnormals.inference.clouds import (
