@@ -52,6 +52,15 @@ def tiny():
 
 
 @pytest.fixture(scope="module")
+def tiny_knn(tiny):
+    """`tiny` with knn patches of 48 neighbours (a patch depends on its centre alone)."""
+    from jaxnormals.inference import Model
+
+    mc = dataclasses.replace(tiny.config.model, neighbourhood="knn", neighbours=(48,))
+    return Model(dataclasses.replace(tiny.config, model=mc), tiny.variables, "knn")
+
+
+@pytest.fixture(scope="module")
 def exported(tiny, tmp_path_factory):
     """`tiny` exported to a model folder (a Path)."""
     from jaxnormals.inference import export_model

@@ -7,18 +7,9 @@ import numpy as np
 import pytest
 
 from jaxnormals import baselines, predict
-from jaxnormals.config import load_preset
 from jaxnormals.errors import InputError
-from jaxnormals.inference import Model, random_model
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-
-
-@pytest.fixture(scope="module")
-def tiny_knn():
-    m = random_model(load_preset(CONFIGS / "tiny.py"), seed=0)
-    mc = dataclasses.replace(m.config.model, neighbourhood="knn", neighbours=(48,))
-    return Model(dataclasses.replace(m.config, model=mc), m.variables, "knn")
 
 
 def _plane_with_a_bump(n=6000, seed=0):

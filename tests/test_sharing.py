@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 from jaxnormals import predict
 from jaxnormals.config import ConfigError, InferenceConfig, load_preset, validate
 from jaxnormals.errors import InputError
-from jaxnormals.inference import Model, random_model, sharing
+from jaxnormals.inference import random_model, sharing
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -83,13 +83,6 @@ def test_anchor_normals_must_match_the_anchors():
     with pytest.raises(InputError, match=r"anchor_normals has shape \(5, 3\), expected \(4, 3\)"):
         sharing.share_from_anchors(pts, tree, np.arange(10), np.arange(10, 14), truth[:5],
                                    neighbours=8, min_anchors=1, max_angle=5.0)
-
-
-@pytest.fixture(scope="module")
-def tiny_knn():
-    m = random_model(load_preset(CONFIGS / "tiny.py"), seed=0)
-    mc = dataclasses.replace(m.config.model, neighbourhood="knn", neighbours=(48,))
-    return Model(dataclasses.replace(m.config, model=mc), m.variables, "knn")
 
 
 def _smooth_sheet(n=4000, seed=0):
