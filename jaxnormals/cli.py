@@ -75,8 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "dense scans); 0 turns it off (default: the model's)")
     p.add_argument("--share-angle", type=flags.finite_float, default=None, metavar="DEG",
                    help="the shared tier (knn models, dense queries): the network at every "
-                        "other point, and its normals' mean at the points between where they "
-                        "agree within DEG degrees; 0 turns it off (default: the model's)")
+                        "4th point (the model's share_stride), and those normals' mean at the "
+                        "points between where they agree within DEG degrees; 0 turns it off "
+                        "(default: the model's)")
     p.add_argument("--dtype", choices=INFERENCE_DTYPES, default=None,
                    help="the network's compute dtype: auto = bfloat16 where matmuls in it are "
                         "fast (GPU, a CPU with AMX or AVX512-BF16), else float32 (default: "
