@@ -98,7 +98,7 @@ def main() -> None:
                 for (s, kk, a, angle) in grid:
                     if (s, kk) != (stride, k):
                         continue
-                    shared = (counts >= a) & (min_cos >= np.cos(np.radians(angle)))
+                    shared = sharing.agrees(counts, min_cos, min_anchors=a, max_angle=angle)
                     out = default.copy()
                     out[rest[shared]] = means[shared]
                     network_share = (positions.size - shared.sum()) / query.size

@@ -97,7 +97,8 @@ def classical_tiers(points: np.ndarray, query: np.ndarray, tiers: list[tuple[int
       out: (M, 3) float32, written at the points taken.
       tree: the cloud's cKDTree (e.g. the sampler's), or None to build one.
       split, name: across processes; the cloud's name for messages.
-      bar: a progress bar advanced by the points taken, piece by piece (not with `split`).
+      bar: a progress bar advanced by the points taken, piece by piece (with `split`, by
+        every process's points, once each tier's shares are gathered).
     Returns:
       (M,) bool the points taken, and the number each tier took.
     """
@@ -116,11 +117,13 @@ def classical_tiers(points: np.ndarray, query: np.ndarray, tiers: list[tuple[int
             normals[piece], variation = baselines.pca_with_variation(
                 points, candidates[piece], k=k, tree=tree, workers=-1, source=name)
             flat[piece] = variation < threshold
-            if bar is not None:
+            if bar is not None and not split:
                 bar.update(int(flat[piece].sum()))
         if split:  # the flat points and their normals of every share
             flat = distributed.gather_rows(flat)
             normals = distributed.gather_rows(normals)
+            if bar is not None:
+                bar.update(int(flat.sum()))
         out[rest[flat]] = normals[flat]
         taken[rest[flat]] = True
         counts.append(int(flat.sum()))
@@ -217,9 +220,7 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=label or "predict",
                smoothing=0.05)
     taken, counts = classical_tiers(sampler.points, query, tiers, out, tree=sampler.tree,
-                                    split=split, name=name, bar=None if split else bar)
-    if split:
-        bar.update(int(taken.sum()))
+                                    split=split, name=name, bar=bar)
     positions = np.flatnonzero(~taken)
     if summary is not None:
         summary["fast_share"] = 1.0 - positions.size / query.size

@@ -51,11 +51,13 @@ def anchor_positions(tree: cKDTree, centres: np.ndarray, stride: int) -> np.ndar
     return np.sort(tree_order(tree, centres)[::stride])
 
 
-def _agreement(found: np.ndarray, present: np.ndarray
+def _agreement(normals: np.ndarray, anchor_row: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(P, k, 3) anchor normals (zero where absent) and (P, k) bool present -> (P, 3)
-    sign-aligned unit mean (zero where none), (P,) int32 counts, (P,) float32 the smallest
-    |cosine| of a present normal to the mean (1 where none)."""
+    """(R, 3) normals and (P, k) rows into them (-1: no anchor there) -> (P, 3) the
+    sign-aligned unit mean of each row's anchors (zero where none), (P,) int32 counts, (P,)
+    float32 the smallest |cosine| of an anchor's normal to the mean (1 where none)."""
+    present = anchor_row >= 0
+    found = normals[np.maximum(anchor_row, 0)] * present[..., None]
     # Align every normal's sign with the nearest anchor's, then take their mean.
     nearest = found[np.arange(found.shape[0]), np.argmax(present, axis=1)]
     sign = np.where(np.einsum("pkc,pc->pk", found, nearest) < 0, np.float32(-1), np.float32(1))
@@ -108,9 +110,7 @@ def anchor_agreement(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
         rows = order[start:start + SHARE_PIECE]
         _, near = tree.query(points[centres[rows]], k=neighbours, workers=workers)
         anchor_row = row_of_point[near.reshape(rows.size, neighbours)]
-        present = anchor_row >= 0
-        found = anchor_normals[np.maximum(anchor_row, 0)] * present[..., None]
-        means[rows], counts[rows], min_cosine[rows] = _agreement(found, present)
+        means[rows], counts[rows], min_cosine[rows] = _agreement(anchor_normals, anchor_row)
     return means, counts, min_cosine
 
 
@@ -128,20 +128,13 @@ def share_from_anchors(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
     _check(neighbours, min_anchors)
     means, counts, min_cosine = anchor_agreement(points, tree, centres, anchors, anchor_normals,
                                                  neighbours=neighbours, workers=workers)
-    return means, _agrees(counts, min_cosine, min_anchors, max_angle)
+    return means, agrees(counts, min_cosine, min_anchors=min_anchors, max_angle=max_angle)
 
 
-def _agrees(counts, min_cosine, min_anchors: int, max_angle: float) -> np.ndarray:
+def agrees(counts: np.ndarray, min_cosine: np.ndarray, *, min_anchors: int,
+           max_angle: float) -> np.ndarray:
+    """The tier's test on `anchor_agreement`'s counts and smallest cosines: (M,) bool."""
     return (counts >= min_anchors) & (min_cosine >= np.float32(np.cos(np.radians(max_angle))))
-
-
-def _piece_agreement(normals: np.ndarray, anchor_row: np.ndarray, min_anchors: int,
-                     max_angle: float) -> tuple[np.ndarray, np.ndarray]:
-    """(P, 3) the anchors' mean and (P,) bool agree, for (P, k) anchor rows (-1: none)."""
-    present = anchor_row >= 0
-    found = normals[np.maximum(anchor_row, 0)] * present[..., None]
-    mean, counts, min_cosine = _agreement(found, present)
-    return mean, _agrees(counts, min_cosine, min_anchors, max_angle)
 
 
 def predict_shared(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
@@ -195,8 +188,9 @@ def predict_shared(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
         if needed.size:
             normals[needed] = network(needed)
             known[needed] = True
-        mean, agree = _piece_agreement(normals, anchor_row, min_anchors, max_angle)
+        mean, counts, min_cosine = _agreement(normals, anchor_row)
         del anchor_row
+        agree = agrees(counts, min_cosine, min_anchors=min_anchors, max_angle=max_angle)
         normals[rows[agree]] = mean[agree]
         shared[rows[agree]] = True
         if on_shared is not None:
