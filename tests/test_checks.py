@@ -31,6 +31,17 @@ def test_a_bad_cloud_gets_the_same_message_everywhere():
     assert messages["orient"] == messages["check"].removeprefix("c.xyz: ")
 
 
+def test_checked_clouds_are_c_ordered():
+    # A Fortran-ordered cloud (pandas' to_numpy, column selection) made every np.take of
+    # the sampler copy the whole cloud first: 16x slower sampling on 10M points.
+    pts = np.asfortranarray(np.random.default_rng(0).normal(size=(50, 3)))
+    nrm = np.asfortranarray(np.tile([0, 0, 1.0], (50, 1)))
+    checked, checked_normals = check_cloud(pts, nrm)
+    assert checked.flags.c_contiguous and checked_normals.flags.c_contiguous
+    np.testing.assert_array_equal(checked, pts)
+    assert PatchSampler(pts, scales=[0.1]).points.flags.c_contiguous
+
+
 def test_levels_of_the_cloud_check():
     line = np.outer(np.linspace(0, 1, 10), [1.0, 2, 3])
     pts, nrm = check_cloud(line.astype(np.float32), np.ones((10, 3)))  # a line has patches

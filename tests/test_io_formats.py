@@ -179,6 +179,16 @@ def test_npy_keeps_its_dtype_and_extra_columns(tmp_path):
     np.testing.assert_array_equal(back[:, :4], arr)
 
 
+@pytest.mark.parametrize("suffix", [".npy", ".xyz", ".ply"])
+def test_read_clouds_are_c_ordered(tmp_path, suffix):
+    # Column selection gives Fortran order, which costs a whole-cloud copy per gather.
+    pts = np.random.default_rng(0).normal(size=(40, 3))
+    io.write_cloud(tmp_path / f"c{suffix}", pts, np.tile([0, 0, 1.0], (40, 1)))
+    cloud = io.read_cloud(tmp_path / f"c{suffix}")
+    assert cloud.points.flags.c_contiguous and cloud.normals.flags.c_contiguous
+    np.testing.assert_allclose(cloud.points, pts, rtol=1e-6)
+
+
 def test_conversion_between_formats_keeps_fields(tmp_path):
     _ply_with_everything(tmp_path / "in.ply", text=False)
     cloud = io.with_normals(io.read_cloud(tmp_path / "in.ply"),

@@ -176,7 +176,9 @@ def cloud_from_table(path: Path, values: np.ndarray, lines: np.ndarray | None,
     used = set(columns.xyz) | set(columns.normals or ())
     fields = {columns.names[c]: values[:, c].astype(dtype) for c in range(values.shape[1])
               if c not in used}
-    return Cloud(path.stem, pts.astype(dtype), normals, fields, layout)
+    # Selecting columns gives Fortran order; C order keeps every later row gather cheap.
+    normals = None if normals is None else np.ascontiguousarray(normals)
+    return Cloud(path.stem, pts.astype(dtype, order="C"), normals, fields, layout)
 
 
 def ordered_columns(cloud: Cloud, columns: Columns | None) -> list[tuple[str, np.ndarray]]:
