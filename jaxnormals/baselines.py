@@ -80,13 +80,13 @@ def _check_neighbours(neighbours, m: int, n: int, k: int, where) -> np.ndarray |
     return nb
 
 
-def _neighbourhoods(pts, q, k, tree, workers, chunk, neighbours=None):
+def _neighbourhoods(pts, q, k, tree, workers, chunk, neighbours=None, rank=None):
     """Yield (rows, neighbours (c, k, 3) float64, query points (c, 3)) per chunk: `rows`
-    indexes `q`, in the tree's spatial order when the tree is queried (`tree_order`: the
-    queries run faster, each row's result is the same)."""
+    indexes `q`, in the tree's spatial order when the tree is queried (`tree_order`, with
+    `rank` when given: the queries run faster, each row's result is the same)."""
     if chunk < 1:
         raise InputError(f"chunk must be >= 1, got {chunk}")
-    order = None if neighbours is not None else tree_order(tree, q)
+    order = None if neighbours is not None else tree_order(tree, q, rank=rank)
     for start in range(0, q.shape[0], chunk):
         stop = min(start + chunk, q.shape[0])
         rows = slice(start, stop) if order is None else order[start:stop]
@@ -140,8 +140,8 @@ def pca_normals(points, query_indices=None, *, k: int, tree: cKDTree | None = No
 
 def pca_with_variation(points, query_indices=None, *, k: int, tree: cKDTree | None = None,
                        workers: int = 1, chunk: int = _DEFAULT_CHUNK,
-                       source: str | os.PathLike | None = None
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       source: str | os.PathLike | None = None,
+                       rank: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """PCA normals and the surface variation of each kNN neighbourhood (Pauly et al. 2002).
 
     The variation ``l0 / (l0 + l1 + l2)`` of the covariance's ascending eigenvalues is 0 on a
@@ -150,13 +150,15 @@ def pca_with_variation(points, query_indices=None, *, k: int, tree: cKDTree | No
 
     Args:
       points, query_indices, k, tree, workers, chunk, source: as `pca_normals`.
+      rank: `sampling.leaf_rank(tree)`, for callers that query a large cloud piece by piece
+        (else each call computes it, a pass over all N points).
     Returns:
       (M, 3) float32 unit normals (unoriented) and (M,) float32 variations in [0, 1/3].
     """
     pts, q, tree = _prepare(points, query_indices, k, tree, source)
     normals = np.empty((q.shape[0], 3), dtype=np.float32)
     variation = np.empty(q.shape[0], dtype=np.float32)
-    for rows, nb, _ in _neighbourhoods(pts, q, k, tree, workers, chunk):
+    for rows, nb, _ in _neighbourhoods(pts, q, k, tree, workers, chunk, rank=rank):
         d = nb - nb.mean(axis=1, keepdims=True)
         values, vectors = np.linalg.eigh(np.matmul(d.transpose(0, 2, 1), d) / nb.shape[1])
         normals[rows] = vectors[:, :, 0]

@@ -64,7 +64,7 @@ def check_patch_overrides(*, radius: Any = None, neighbours: Any = None,
 def check_cloud(points: Any, normals: Any = None, *, name: Name = None, extent: bool = True,
                 plane: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
     """Checks a cloud; returns its points as float64 and its normals as float32 (or None),
-    both C-ordered.
+    both C-ordered (the inputs themselves where they already are: read, never written).
 
     Always: points of shape (N, 3), real and finite; normals (when given) of the same shape
     and finite. With `extent` (patches need a radius): at least one point and a non-zero
@@ -89,7 +89,7 @@ def check_cloud(points: Any, normals: Any = None, *, name: Name = None, extent: 
         raise InputError(f"points must be real numbers, got dtype {pts.dtype}", path=name)
     # C order: NumPy's take/gather on a Fortran-ordered cloud (what column selection and
     # pandas give) copies the whole cloud on every call first.
-    pts = pts.astype(np.float64, order="C")
+    pts = np.asarray(pts, dtype=np.float64, order="C")
     n = pts.shape[0]
     least = 3 if plane else 1 if extent else 0
     if n < least:
@@ -105,7 +105,7 @@ def check_cloud(points: Any, normals: Any = None, *, name: Name = None, extent: 
         if nrm.shape[0] != n:
             raise InputError(f"{nrm.shape[0]} normals for {n} points: normals must have the "
                              f"shape of the points", path=name)
-        nrm = nrm.astype(np.float32, order="C")
+        nrm = np.asarray(nrm, dtype=np.float32, order="C")
         _check_finite(nrm, "normals", "components", name)
     if extent or plane:
         diag = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))

@@ -40,6 +40,9 @@ def test_checked_clouds_are_c_ordered():
     assert checked.flags.c_contiguous and checked_normals.flags.c_contiguous
     np.testing.assert_array_equal(checked, pts)
     assert PatchSampler(pts, scales=[0.1]).points.flags.c_contiguous
+    # A cloud already float64 and C-ordered is not copied (the fast path checks its cloud
+    # once per piece: a copy each time cost 240 MB and page faults on 10M points).
+    assert check_cloud(checked)[0] is checked
 
 
 def test_levels_of_the_cloud_check():

@@ -20,6 +20,7 @@ from jaxnormals.sampling import (
     PatchSampler,
     TrainBatches,
     epoch_center_indices,
+    leaf_rank,
     plane_labels,
     prefetch,
     tree_order,
@@ -446,3 +447,17 @@ def test_tree_order_is_a_permutation_that_keeps_neighbours_together():
     # consecutive queries lie close together, unlike the random order they came in
     assert step(query[order]) < 0.2 * step(query)
     assert tree_order(tree, np.zeros(0, np.int64)).size == 0
+
+
+def test_leaf_rank_is_the_inverse_of_the_leaf_order_and_kept_by_the_sampler():
+    points, _ = _sphere(5000, seed=4)
+    sampler = PatchSampler(points, scales=[0.1], num_points=16, neighbourhood="knn",
+                           neighbours=[16])
+    rank = sampler.leaf_rank
+    np.testing.assert_array_equal(rank[sampler.tree.indices], np.arange(5000))
+    assert sampler.leaf_rank is rank  # made once, reused by every call of predict
+    query = np.random.default_rng(1).permutation(5000)[:700]
+    order = tree_order(sampler.tree, query, rank=rank)
+    np.testing.assert_array_equal(order, tree_order(sampler.tree, query))
+    assert np.all(np.diff(rank[query[order]]) > 0)
+    np.testing.assert_array_equal(leaf_rank(sampler.tree), rank)

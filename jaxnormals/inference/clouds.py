@@ -19,7 +19,7 @@ from jaxnormals.checks import check_cloud, check_indices, check_int, check_patch
 from jaxnormals.inference import sharing
 from jaxnormals.inference.models import Model
 from jaxnormals.inference.prediction import BLOCK, DEFAULT_BATCH_SIZE, predict
-from jaxnormals.sampling import PatchSampler
+from jaxnormals.sampling import PatchSampler, leaf_rank
 
 # A patch should hold at least this many distinct points: fewer and the network sees
 # a handful of resampled points (`neighbourhood_summary` warns).
@@ -81,8 +81,9 @@ def fast_path_tiers(inference, num_cloud_points: int, *, fast_variation: float |
 
 
 def classical_tiers(points: np.ndarray, query: np.ndarray, tiers: list[tuple[int, float]],
-                    out: np.ndarray, *, tree=None, split: bool = False, name=None,
-                    bar: tqdm | None = None) -> tuple[np.ndarray, list[int]]:
+                    out: np.ndarray, *, tree=None, rank: np.ndarray | None = None,
+                    split: bool = False, name=None, bar: tqdm | None = None
+                    ) -> tuple[np.ndarray, list[int]]:
     """Runs the fast path's tiers in order on the query points no earlier tier took.
 
     A tier takes the points whose k-point neighbourhood has a surface variation below its
@@ -96,6 +97,7 @@ def classical_tiers(points: np.ndarray, query: np.ndarray, tiers: list[tuple[int
       tiers: see `fast_path_tiers`.
       out: (M, 3) float32, written at the points taken.
       tree: the cloud's cKDTree (e.g. the sampler's), or None to build one.
+      rank: its `sampling.leaf_rank` (e.g. the sampler's), or None to make it once here.
       split, name: across processes; the cloud's name for messages.
       bar: a progress bar advanced by the points taken, piece by piece (with `split`, by
         every process's points, once each tier's shares are gathered).
@@ -104,8 +106,10 @@ def classical_tiers(points: np.ndarray, query: np.ndarray, tiers: list[tuple[int
     """
     taken = np.zeros(query.size, dtype=bool)
     counts = []
-    if tree is None and tiers:
-        tree = cKDTree(points)
+    if tiers:  # checked and converted once, so each piece's check takes the array as is
+        points, _ = check_cloud(points, name=name, extent=False)
+        tree = cKDTree(points) if tree is None else tree
+        rank = leaf_rank(tree) if rank is None else rank
     for k, threshold in tiers:
         rest = np.flatnonzero(~taken)
         lo, hi = distributed.process_rows(rest.size) if split else (0, rest.size)
@@ -115,7 +119,7 @@ def classical_tiers(points: np.ndarray, query: np.ndarray, tiers: list[tuple[int
         for start in range(0, candidates.size, TIER_PIECE):
             piece = slice(start, start + TIER_PIECE)
             normals[piece], variation = baselines.pca_with_variation(
-                points, candidates[piece], k=k, tree=tree, workers=-1, source=name)
+                points, candidates[piece], k=k, tree=tree, workers=-1, source=name, rank=rank)
             flat[piece] = variation < threshold
             if bar is not None and not split:
                 bar.update(int(flat[piece].sum()))
@@ -220,7 +224,7 @@ def predict_normals(model: Model, points: np.ndarray, query_indices: np.ndarray 
     bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=label or "predict",
                smoothing=0.05)
     taken, counts = classical_tiers(sampler.points, query, tiers, out, tree=sampler.tree,
-                                    split=split, name=name, bar=bar)
+                                    rank=sampler.leaf_rank, split=split, name=name, bar=bar)
     positions = np.flatnonzero(~taken)
     if summary is not None:
         summary["fast_share"] = 1.0 - positions.size / query.size

@@ -256,7 +256,8 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
     # A knn patch depends on (seed, its centre) alone: cut the patches in the tree's
     # spatial order (faster neighbour queries and gathers, `tree_order`), then put the rows
     # back in query order.
-    order = tree_order(sampler.tree, query) if sampler.neighbours is not None else None
+    order = tree_order(sampler.tree, query, rank=sampler.leaf_rank) \
+        if sampler.neighbours is not None else None
     batches = block_batches(sampler, query if order is None else query[order],
                             batch_size=batch_size, seed=seed, block_start=block_start,
                             with_labels=with_plane)

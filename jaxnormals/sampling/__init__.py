@@ -24,7 +24,7 @@ selection done with segmented NumPy operations.
 The modules, by job:
 
     patches      PatchBatch, PatchSampler (the three neighbourhood rules), point_keys,
-                 tree_order
+                 leaf_rank, tree_order
     grid         CellGrid: rejection sampling of dense balls
     labels       plane_labels
     order        epoch_center_indices, TrainBatches
@@ -34,7 +34,7 @@ The modules, by job:
 from jaxnormals.config import NEIGHBOURHOODS
 from jaxnormals.sampling.labels import plane_labels
 from jaxnormals.sampling.order import TrainBatches, epoch_center_indices
-from jaxnormals.sampling.patches import PatchBatch, PatchSampler, point_keys, tree_order
+from jaxnormals.sampling.patches import PatchBatch, PatchSampler, leaf_rank, point_keys, tree_order
 from jaxnormals.sampling.prefetching import Prefetcher, prefetch
 
 __all__ = [
@@ -44,6 +44,7 @@ __all__ = [
     "Prefetcher",
     "TrainBatches",
     "epoch_center_indices",
+    "leaf_rank",
     "plane_labels",
     "point_keys",
     "prefetch",

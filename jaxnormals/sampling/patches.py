@@ -70,7 +70,17 @@ def point_keys(salt: int, centres: np.ndarray, scale: int, count: int) -> np.nda
     return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 2**53)
 
 
-def tree_order(tree: cKDTree, indices: np.ndarray) -> np.ndarray:
+def leaf_rank(tree: cKDTree) -> np.ndarray:
+    """(N,) int64 the place of each point in the tree's leaf order (``tree.indices``): the
+    inverse permutation `tree_order` sorts by. It costs a pass over the whole cloud, so
+    callers that order many small queries compute it once (`PatchSampler.leaf_rank`)."""
+    rank = np.empty(tree.n, dtype=np.int64)
+    rank[tree.indices] = np.arange(tree.n)
+    return rank
+
+
+def tree_order(tree: cKDTree, indices: np.ndarray, *, rank: np.ndarray | None = None
+               ) -> np.ndarray:
     """The positions of `indices` sorted by their points' place in the tree's leaf order
     (``tree.indices``), so that consecutive positions hold nearby points.
 
@@ -81,11 +91,12 @@ def tree_order(tree: cKDTree, indices: np.ndarray) -> np.ndarray:
     Args:
       tree: the cKDTree of the cloud `indices` point into.
       indices: (M,) int point indices in [0, tree.n).
+      rank: `leaf_rank(tree)`, to reuse across calls (without it every call makes it anew,
+        a pass over all N points: on a 10M-point cloud 70 ms and 80 MB per call).
     Returns:
       (M,) int64 permutation of range(M).
     """
-    rank = np.empty(tree.n, dtype=np.int64)
-    rank[tree.indices] = np.arange(tree.n)
+    rank = leaf_rank(tree) if rank is None else rank
     return np.argsort(rank[np.asarray(indices)], kind="stable")
 
 
@@ -154,6 +165,7 @@ class PatchSampler:
         self.neighbourhood = neighbourhood
         self.neighbours: tuple[int, ...] | None = None
         self._tree = cKDTree(self._points)
+        self._leaf_rank: np.ndarray | None = None
         self._grids: tuple[CellGrid | None, ...] = (None,) * scales_arr.size
         if neighbourhood == "knn":
             if radii is not None:
@@ -239,6 +251,14 @@ class PatchSampler:
     def tree(self) -> cKDTree:
         """The cloud's cKDTree (shared with callers that query the same points)."""
         return self._tree
+
+    @property
+    def leaf_rank(self) -> np.ndarray:
+        """`leaf_rank` of the sampler's tree, made on first use and kept (pass it as
+        ``tree_order(..., rank=)``)."""
+        if self._leaf_rank is None:
+            self._leaf_rank = leaf_rank(self._tree)
+        return self._leaf_rank
 
     @property
     def distinct_points(self) -> tuple[int, ...]:
