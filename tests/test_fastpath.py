@@ -150,3 +150,53 @@ def test_the_command_reports_each_tier_and_a_knn_models_counts(tiny_knn, tmp_pat
     assert cli.main(["predict", str(cloud), "-o", str(tmp_path / "off.xyz"), "--ckpt", str(run),
                      "--no-progress", "--wide-variation", "0.5"]) == 2
     assert "wide_variation must be in [0, 1/3]" in capsys.readouterr().err
+
+
+def _mostly_noisy_plane(n, clean_share, seed=0):
+    """A plane whose points have noise 2.5% of its width, but for `clean_share` of them: a
+    clean square apart in one corner."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-1, 0.6, (n, 2))
+    z = 0.05 * rng.standard_normal(n)
+    clean = np.arange(n) < round(clean_share * n)
+    xy[clean] = rng.uniform(0.8, 1.0, (clean.sum(), 2))
+    z[clean] = 0.0
+    return np.column_stack([xy, z]), clean
+
+
+def test_a_tier_is_skipped_when_its_probe_finds_almost_nothing_flat(monkeypatch):
+    from jaxnormals.inference import clouds
+
+    n = clouds.TIER_PROBE_FROM + 5000
+    pts, clean = _mostly_noisy_plane(n, clean_share=0.004)
+    query = np.arange(n)
+    _, variation = baselines.pca_with_variation(pts, query, k=16)
+    assert (variation[clean] < 0.016).mean() > 0.9   # the full pass would take the square
+    assert (variation[~clean] < 0.016).mean() < 0.001
+    rows = []
+    real = baselines.pca_with_variation
+    monkeypatch.setattr(baselines, "pca_with_variation",
+                        lambda p, q, **kw: rows.append(len(q)) or real(p, q, **kw))
+    out = np.zeros((n, 3), np.float32)
+    taken, counts = clouds.classical_tiers(pts, query, [(16, 0.016)], out)
+    assert counts == [0] and not taken.any() and not out.any()
+    assert rows == [clouds.TIER_PROBE]   # the probe only, no pass over every point
+
+
+def test_a_tier_whose_probe_finds_flat_points_runs_the_full_rule():
+    from jaxnormals.inference import clouds
+
+    n = clouds.TIER_PROBE_FROM + 5000
+    pts, clean = _mostly_noisy_plane(n, clean_share=0.2)
+    query = np.arange(n)
+    pca, variation = baselines.pca_with_variation(pts, query, k=16)
+    out = np.zeros((n, 3), np.float32)
+    taken, counts = clouds.classical_tiers(pts, query, [(16, 0.016)], out)
+    np.testing.assert_array_equal(taken, variation < 0.016)
+    assert counts == [int(taken.sum())] and taken[clean].mean() > 0.9
+    np.testing.assert_array_equal(out[taken], pca[taken])
+    # a small query is never probed: the full rule, even where almost nothing is flat
+    small, small_clean = _mostly_noisy_plane(20_000, clean_share=0.004)
+    taken, _ = clouds.classical_tiers(small, np.arange(20_000), [(16, 0.016)],
+                                      np.zeros((20_000, 3), np.float32))
+    assert taken[small_clean].mean() > 0.9

@@ -26,6 +26,13 @@ from jaxnormals.sampling import PatchSampler, leaf_rank
 MIN_PATCH_POINTS = 32
 # Query points per piece of a fast-path tier (the progress bar advances per piece).
 TIER_PIECE = 65_536
+# A tier runs on more than TIER_PROBE_FROM query points only when a probe of TIER_PROBE of
+# them, evenly spread over the query, finds at least TIER_MIN_SHARE flat: on a noisy scan no
+# point passes the test, and the pass over every point was time for nothing (bench/README.md,
+# "The fast path's probe").
+TIER_PROBE = 4096
+TIER_PROBE_FROM = 16 * TIER_PROBE
+TIER_MIN_SHARE = 0.01
 
 
 def neighbourhood_summary(sampler: PatchSampler, *, probe: int = 256) -> dict[str, Any]:
@@ -87,7 +94,10 @@ def classical_tiers(points: np.ndarray, query: np.ndarray, tiers: list[tuple[int
     """Runs the fast path's tiers in order on the query points no earlier tier took.
 
     A tier takes the points whose k-point neighbourhood has a surface variation below its
-    threshold and writes their PCA normal (`baselines.pca_with_variation`) into `out`.
+    threshold and writes their PCA normal (`baselines.pca_with_variation`) into `out`. On a
+    query of more than TIER_PROBE_FROM points it first tests TIER_PROBE of them, evenly
+    spread, and is skipped when fewer than TIER_MIN_SHARE of those pass (the points then go
+    to the network). The probe depends on the cloud and the query alone.
     With `split`, each process computes its share of a tier's candidates and the shares are
     gathered, so every process returns the same.
 
@@ -112,6 +122,13 @@ def classical_tiers(points: np.ndarray, query: np.ndarray, tiers: list[tuple[int
         rank = leaf_rank(tree) if rank is None else rank
     for k, threshold in tiers:
         rest = np.flatnonzero(~taken)
+        if rest.size > TIER_PROBE_FROM:
+            probe = query[rest[np.linspace(0, rest.size - 1, TIER_PROBE).astype(np.int64)]]
+            _, variation = baselines.pca_with_variation(points, probe, k=k, tree=tree,
+                                                        workers=-1, source=name, rank=rank)
+            if np.mean(variation < threshold) < TIER_MIN_SHARE:
+                counts.append(0)
+                continue
         lo, hi = distributed.process_rows(rest.size) if split else (0, rest.size)
         candidates = query[rest[lo:hi]]
         flat = np.zeros(candidates.size, dtype=bool)
