@@ -16,7 +16,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 D="python -m jaxnormals.datasets"
-TRAIN_SET=() TUNE_SET=()  # overrides after each step's own (recipes/smoke.sh's)
+TRAIN_SET=()  # overrides after each step's own (recipes/smoke.sh's)
 [ -z "${SMOKE:-}" ] || source recipes/smoke.sh
 MESHES=${MESHES:-../shared/meshes/train}
 DATA=${DATA:-data}
@@ -72,18 +72,18 @@ train knn2 --init-from $RUNS/knn1 --set model.neighbourhood=knn --set model.neig
     --set model.num_points=256 --set train.normal_loss=squared --set train.learning_rate=2e-4 \
     --set train.epochs=5 --set data.patches_per_shape=100
 
-# 4. The fast path's threshold, chosen on the validation clouds, written with the weights.
-#    Its wide tier ships off (inference.wide_variation = 0): validation chose 0.016 at 512
-#    points (`bench/tune_fast_path.py --tier wide --wide-neighbours 512`), but on the held-back
-#    100k clouds the two tiers cost 2.26% against the network alone, over the 2% allowed
-#    (docs/NEIGHBOURHOODS.md); `--wide-variation 0.016` turns it on for noisy dense scans.
-THRESHOLD=$(python bench/tune_fast_path.py --ckpt $RUNS/knn2 --data $DATA/varied "${TUNE_SET[@]}" \
-    | tail -1 | python -c "import json, sys; print(json.load(sys.stdin)['chosen_threshold'])")
-# Prediction computes in bfloat16 where the hardware's bf16 matmuls are fast (inference.dtype
-# auto: a GPU, a CPU with AMX or AVX512-BF16), float32 elsewhere. The shared tier's angle (20
-# degrees, with the config's stride 4, 48 neighbours, 6 anchors) was chosen on validation by
-# `bench/tune_shared_tier.py` (whole-cloud predictions of every validation point: about 40
-# minutes here, so not re-run by this recipe; bench/README.md, "The shared tier").
-jaxnormals export $RUNS/knn2 -o "$SHIPPED" --set inference.fast_variation=$THRESHOLD \
-    --set inference.dtype=auto --set inference.share_angle=20
-echo "shipped: $SHIPPED (fast path threshold $THRESHOLD)"
+# 4. The inference settings written with the weights. The fast path's threshold (0.004) and
+#    the shared tier's angle (16 degrees, with the config's stride 4, 48 neighbours, 6
+#    anchors) were chosen together on validation by `bench/tune_shared_tier.py
+#    --fast-variations ...` (whole-cloud predictions of every validation point: about 40
+#    minutes here without its cache, so not re-run by this recipe; bench/README.md, "The fast
+#    path and the shared tier, per density"): every density within 0.35% of the network
+#    everywhere. `bench/tune_fast_path.py` alone (500 `.pidx` points per cloud, the mean only)
+#    chose 0.016, which cost 1.4-1.7% on the held-back splits. The wide tier ships off
+#    (inference.wide_variation = 0: with 512 points at 0.016 it cost 2.26% on the held-back
+#    100k clouds, docs/NEIGHBOURHOODS.md); `--wide-variation 0.016` turns it on for noisy
+#    dense scans. Prediction computes in bfloat16 where the hardware's bf16 matmuls are fast
+#    (inference.dtype auto: a GPU, a CPU with AMX or AVX512-BF16), float32 elsewhere.
+jaxnormals export $RUNS/knn2 -o "$SHIPPED" --set inference.fast_variation=0.004 \
+    --set inference.dtype=auto --set inference.share_angle=16
+echo "shipped: $SHIPPED"

@@ -25,4 +25,3 @@ TRAIN_SET=(--set train.epochs=1 --set data.patches_per_shape=1 --set train.lr_sc
            --set train.learning_rate=1e-4 --set data.val_points_per_cloud=5 --no-progress)
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$SMOKE_DIR/jax-cache}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0
-TUNE_SET=(--points 20)

@@ -4,7 +4,6 @@ the committed bbox-v1 weights were trained with, and (slow) the smoke mode runs 
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import shlex
 import subprocess
@@ -17,15 +16,13 @@ ROOT = Path(__file__).resolve().parents[1]
 RECIPES = sorted((ROOT / "recipes").glob("*.sh"))
 
 # A stand-in for `python` and `jaxnormals`: logs each command instead of running it (a train
-# run's folder is made so the recipe can mark it finished; the fast-path tuner prints a
-# threshold), and passes `python -c` through.
+# run's folder is made so the recipe can mark it finished), and passes `python -c` through.
 STUB = r"""
 python() {
     if [ "$1" = -c ]; then command python "$@"; return; fi
     printf '%s\n' "python $(printf '%q ' "$@")" >> "$RECIPE_LOG"
     local prev=
     for a in "$@"; do [ "$prev" = --workdir ] && mkdir -p "$a"; prev=$a; done
-    [ "$1" != bench/tune_fast_path.py ] || echo '{"chosen_threshold": 0.03}'
 }
 jaxnormals() { printf '%s\n' "jaxnormals $(printf '%q ' "$@")" >> "$RECIPE_LOG"; }
 export -f python jaxnormals
@@ -98,20 +95,19 @@ def test_from_scratch_starts_stage_9_from_the_bbox_recipe(tmp_path):
     assert outs == [export] and not any("jaxnormals/weights" in o for o in outs)
 
 
-def test_the_shipped_export_writes_the_tuned_threshold_and_leaves_the_wide_tier_off(tmp_path):
-    """Stage 10's export sets the first tier's threshold to what its tuning run printed (the
-    stub prints 0.03), the compute dtype and the shared tier's angle, as the shipped config
-    has them; the wide tier stays off."""
+def test_the_shipped_export_writes_the_tuned_settings_and_leaves_the_wide_tier_off(tmp_path):
+    """Stage 10's export sets the fast path's threshold, the compute dtype and the shared
+    tier's angle as the shipped config has them; the wide tier stays off."""
     from jaxnormals import config as config_lib
 
     cmds = dry_run(tmp_path, ROOT / "recipes" / "shipped.sh")
     export = [c for c in cmds if c[:2] == ["jaxnormals", "export"]][-1]
     sets = [export[i + 1] for i, word in enumerate(export) if word == "--set"]
-    assert sets == ["inference.fast_variation=0.03", "inference.dtype=auto",
-                    "inference.share_angle=20"]
+    assert sets == ["inference.fast_variation=0.004", "inference.dtype=auto",
+                    "inference.share_angle=16"]
     built = config_lib.validate(config_lib.override(config_lib.Config(), sets))
     shipped = config_lib.load_json(ROOT / "jaxnormals/weights/default/config.json")
-    assert built.inference == dataclasses.replace(shipped.inference, fast_variation=0.03)
+    assert built.inference == shipped.inference
     assert shipped.inference.wide_variation == 0
 
 
