@@ -114,7 +114,8 @@ class PatchSampler:
       the patches of a translated or rescaled cloud are the same.
 
     Args:
-      points: (N, 3) float coordinates.
+      points: (N, 3) float coordinates (kept without a copy when already float64 and
+        C-ordered: leave them unchanged while the sampler is in use).
       normals: (N, 3) float ground-truth normals (unoriented), or None.
       scales: S radii as fractions of the bounding-box diagonal, each > 0.
       num_points: K, points per patch.
