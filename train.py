@@ -166,4 +166,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from jaxnormals import runtime  # no JAX
+
+    runtime.restart_with_huge_pages()  # first: it re-executes the command
     sys.exit(main())

@@ -325,4 +325,8 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
+    from jaxnormals import runtime
+
+    # As train.py and `jaxnormals` run (JAXNORMALS_HUGE_PAGES=0: glibc's default pages).
+    runtime.restart_with_huge_pages()
     main()

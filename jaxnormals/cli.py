@@ -217,6 +217,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    runtime.restart_with_huge_pages()
     sys.exit(main())
 
 
@@ -225,8 +226,10 @@ def entry_point() -> None:
 
     After an interrupt the interpreter's normal shutdown can crash inside XLA's threads
     (seen as a segfault after "interrupted"); nothing is left to clean up by then, so
-    the process exits at once with 130.
+    the process exits at once with 130. The process is first restarted with huge pages for
+    malloc's large blocks where that helps (`runtime.restart_with_huge_pages`).
     """
+    runtime.restart_with_huge_pages()
     code = main()
     if code == 130:
         sys.stdout.flush()

@@ -1,4 +1,5 @@
-"""Process settings for the command lines: glibc's malloc kept from returning memory.
+"""Process settings for the command lines: glibc's malloc kept from returning memory, and
+its large blocks on transparent huge pages.
 
 With glibc's default malloc settings, each call of the compiled network frees its
 activation buffers back to the kernel (large blocks are mmap'ed and unmapped; the heap top
@@ -13,6 +14,13 @@ The command line (`jaxnormals.cli.main`) calls it at start; a library user can c
 too, or set glibc's own ``MALLOC_MMAP_THRESHOLD_``/``MALLOC_TRIM_THRESHOLD_``/
 ``MALLOC_TOP_PAD_`` variables. ``JAXNORMALS_MALLOC=default`` in the environment keeps
 glibc's defaults.
+
+Blocks above 32 MiB (glibc's largest mmap threshold) are mapped afresh whatever the
+thresholds: a paper-width train step's activations fault in 172,000 pages per step, a third
+of its CPU time in the kernel. glibc's ``glibc.malloc.hugetlb=1`` tunable maps them on
+transparent huge pages (2 MiB: 857 faults per step, bench/README.md), but glibc reads it
+only when a process starts, so `restart_with_huge_pages` re-executes the command with it
+set; the entry points (`jaxnormals`, train.py, evaluate.py) call it first.
 """
 
 from __future__ import annotations
@@ -20,8 +28,14 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import sys
+from collections.abc import Callable
 
-__all__ = ["MALLOC_SETTINGS", "tune_malloc"]
+__all__ = ["HUGE_PAGES_TUNABLE", "MALLOC_SETTINGS", "restart_with_huge_pages", "tune_malloc"]
+
+# glibc >= 2.35: madvise(MADV_HUGEPAGE) on malloc's mmap'ed blocks.
+HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb=1"
+_THP_ENABLED = "/sys/kernel/mm/transparent_hugepage/enabled"
 
 # mallopt parameters (glibc's malloc.h) and the values set.
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
@@ -56,3 +70,48 @@ def tune_malloc(environ: dict[str, str] | None = None) -> bool:
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     accepted = [mallopt(param, value) == 1 for param, value in MALLOC_SETTINGS.values()]
     return all(accepted)
+
+
+def _glibc_version() -> tuple[int, int] | None:
+    try:
+        name, version = os.confstr("CS_GNU_LIBC_VERSION").split()
+        major, minor = version.split(".")[:2]
+        return (int(major), int(minor)) if name == "glibc" else None
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def huge_pages_wanted(environ: dict[str, str] | None = None, *,
+                      thp_file: str = _THP_ENABLED) -> bool:
+    """Whether this process should be restarted with HUGE_PAGES_TUNABLE: glibc >= 2.35, the
+    kernel's transparent huge pages in ``madvise`` mode (with ``always`` they are used
+    already, with ``never`` not at all), the tunable not yet in ``GLIBC_TUNABLES``, and
+    neither ``JAXNORMALS_MALLOC=default`` nor ``JAXNORMALS_HUGE_PAGES=0`` set."""
+    env = os.environ if environ is None else environ
+    if env.get("JAXNORMALS_MALLOC", "") == "default" or env.get("JAXNORMALS_HUGE_PAGES") == "0":
+        return False
+    if "glibc.malloc.hugetlb" in env.get("GLIBC_TUNABLES", ""):
+        return False
+    version = _glibc_version()
+    if version is None or version < (2, 35):
+        return False
+    try:
+        with open(thp_file) as f:
+            return "[madvise]" in f.read()
+    except OSError:
+        return False
+
+
+def restart_with_huge_pages(*, execv: Callable[[str, list[str]], None] = os.execv) -> None:
+    """Re-executes the running command (``sys.orig_argv``) with HUGE_PAGES_TUNABLE added to
+    ``GLIBC_TUNABLES`` when `huge_pages_wanted`; otherwise returns at once. Call it first in
+    a command's entry point, never from a function a library user calls (it replaces the
+    process). `execv` is for tests."""
+    if not huge_pages_wanted():
+        return
+    tunables = os.environ.get("GLIBC_TUNABLES", "")
+    os.environ["GLIBC_TUNABLES"] = f"{tunables}:{HUGE_PAGES_TUNABLE}" if tunables \
+        else HUGE_PAGES_TUNABLE
+    sys.stdout.flush()
+    sys.stderr.flush()
+    execv(sys.executable, list(sys.orig_argv))

@@ -4,6 +4,7 @@ import platform
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -57,3 +58,87 @@ def test_cli_tunes_malloc_first(monkeypatch, capsys):
     assert cli.main(["predict", "missing.xyz", "-o", "out.xyz"]) == 2
     assert calls == [True]
     assert "missing.xyz" in capsys.readouterr().err
+
+
+# 80 MiB blocks (above glibc's 32 MiB mmap ceiling) from malloc, written and freed, ten
+# times: mapped afresh each time, in 4 KiB pages unless the process runs with
+# glibc.malloc.hugetlb=1 (NumPy's own arrays would not show it: NumPy madvises them itself).
+BIG_FAULTS = textwrap.dedent("""
+    import ctypes, os, resource
+    from jaxnormals import runtime
+    runtime.restart_with_huge_pages()
+    libc = ctypes.CDLL("libc.so.6")
+    libc.malloc.restype = ctypes.c_void_p
+    libc.free.argtypes = [ctypes.c_void_p]
+    def once():
+        block = libc.malloc(80 << 20)
+        ctypes.memset(block, 1, 80 << 20)
+        libc.free(block)
+    once()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(10):
+        once()
+    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 10
+    print(os.environ.get("GLIBC_TUNABLES", "") + "|" + str(faults))
+""")
+
+
+def _thp(tmp_path, text):
+    path = tmp_path / "enabled"
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.skipif(not GLIBC or runtime._glibc_version() < (2, 35), reason="glibc >= 2.35")
+def test_huge_pages_are_wanted_only_in_madvise_mode_and_once(tmp_path):
+    madvise = _thp(tmp_path, "always [madvise] never\n")
+    assert runtime.huge_pages_wanted({}, thp_file=madvise)
+    assert not runtime.huge_pages_wanted({}, thp_file=_thp(tmp_path, "[always] madvise never"))
+    assert not runtime.huge_pages_wanted({}, thp_file=_thp(tmp_path, "always madvise [never]"))
+    assert not runtime.huge_pages_wanted({}, thp_file=str(tmp_path / "missing"))
+    for env in ({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}, {"JAXNORMALS_MALLOC": "default"},
+                {"JAXNORMALS_HUGE_PAGES": "0"}):
+        assert not runtime.huge_pages_wanted(env, thp_file=madvise)
+
+
+def test_restart_adds_the_tunable_and_re_executes_the_same_command(monkeypatch):
+    calls = []
+    monkeypatch.setattr(runtime, "huge_pages_wanted", lambda: True)
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.arena_max=2")
+    runtime.restart_with_huge_pages(execv=lambda exe, argv: calls.append((exe, argv)))
+    assert calls == [(sys.executable, list(sys.orig_argv))]
+    assert runtime.os.environ["GLIBC_TUNABLES"] == \
+        "glibc.malloc.arena_max=2:" + runtime.HUGE_PAGES_TUNABLE
+    monkeypatch.setattr(runtime, "huge_pages_wanted", lambda: False)
+    runtime.restart_with_huge_pages(execv=lambda exe, argv: calls.append("again"))
+    assert len(calls) == 1
+
+
+@pytest.mark.skipif(not runtime.huge_pages_wanted(), reason="no glibc >= 2.35 with THP madvise")
+def test_a_restarted_process_maps_large_blocks_on_huge_pages():
+    run = lambda env: subprocess.run(  # noqa: E731
+        [sys.executable, "-c", BIG_FAULTS], capture_output=True, text=True, check=True,
+        env={**runtime.os.environ, **env}).stdout.strip().split("|")
+    tunables, faults = run({})
+    assert runtime.HUGE_PAGES_TUNABLE in tunables   # it re-executed itself with the tunable
+    _, plain = run({"JAXNORMALS_HUGE_PAGES": "0"})
+    assert float(plain) > 15_000   # 80 MiB in 4 KiB pages
+    assert float(faults) < 0.1 * float(plain)
+
+
+@pytest.mark.skipif(not runtime.huge_pages_wanted(), reason="no glibc >= 2.35 with THP madvise")
+@pytest.mark.parametrize("entry", ["train.py", "evaluate.py", "jaxnormals"])
+def test_every_entry_point_restarts_itself_once_with_huge_pages(entry):
+    # Each start prints its GLIBC_TUNABLES; the entry point's first act re-executes the
+    # command, so two starts are printed, the second with the tunable, then the version.
+    run = ("runpy.run_module('jaxnormals', run_name='__main__')" if entry == "jaxnormals"
+           else f"runpy.run_path({entry!r}, run_name='__main__')")
+    code = ("import os, runpy, sys; print('start', os.environ.get('GLIBC_TUNABLES', ''), "
+            f"flush=True); sys.argv = [{entry!r}, '--version']; {run}")
+    root = Path(__file__).resolve().parents[1]
+    env = {k: v for k, v in runtime.os.environ.items() if k != "GLIBC_TUNABLES"}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=root, env=env, timeout=120)
+    starts = [line.strip() for line in done.stdout.splitlines() if line.startswith("start")]
+    assert starts == ["start", "start " + runtime.HUGE_PAGES_TUNABLE], done.stdout + done.stderr
+    assert done.returncode == 0 and done.stdout.strip().splitlines()[-1][:1].isalnum()
