@@ -27,11 +27,12 @@ max pooling, no classifier, normal loss only), ``cpu`` (configs/cpu.py, the ship
 
 PCPNet's PyTorch original on the reference 2-core machine: inference 94 patches/s and
 training 32.5 patches/s at batch 64 (single scale), 6.8 patches/s 3-scale inference,
-loader 7,700 / 3,100 patches/s (1 / 3 radii).
+loader 7,700 / 3,100 patches/s (1 / 3 radii). ``--pcpnet FILE`` takes the single-scale
+figures from `bench/pcpnet_reference.py`'s output instead, measured on the same machine.
 
 Usage: ``python bench/throughput.py [--quick] [--configs cpu,paper-single] [--dtype bfloat16]
-[--repeats 3] [--infer-batches 32,64,128] [--predict-points 100000]``. XLA flags go through
-the ``XLA_FLAGS`` environment variable as usual.
+[--repeats 3] [--infer-batches 32,64,128] [--predict-points 100000] [--pcpnet FILE]``.
+XLA flags go through the ``XLA_FLAGS`` environment variable as usual.
 """
 
 from __future__ import annotations
@@ -66,6 +67,23 @@ from jaxnormals.training import create_train_state, device_batch, make_train_ste
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ("paper-single", "paper-multi", "pcpnet-equivalent", "cpu")
 PCPNET = {"infer_single": 94.0, "train_single": 32.5, "infer_multi": 6.8}
+
+
+def pcpnet_reference(path: Path | None) -> dict[str, float]:
+    """PCPNET, or the single-scale figures that `bench/pcpnet_reference.py` wrote to `path`
+    (measured on this machine: the multi-scale ratio is then left out)."""
+    if path is None:
+        return PCPNET
+    figures = {"pcpnet_train_patches_per_s": "train_single",
+               "pcpnet_infer_patches_per_s": "infer_single"}
+    reference = {}
+    for line in path.read_text().splitlines():
+        record = json.loads(line) if line.strip() else {}
+        if record.get("figure") in figures and "round" not in record:  # the summaries
+            reference[figures[record["figure"]]] = float(record["value"])
+    if not reference:
+        raise SystemExit(f"error: {path}: no pcpnet_*_patches_per_s line")
+    return reference
 
 
 def make_config(name: str, *, dtype: str = "float32") -> Config:
@@ -236,6 +254,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--predict-batch", type=int, default=64)
     ap.add_argument("--loader-steps", type=int, default=10)
     ap.add_argument("--skip", default="", help="comma list of: predict,sampler,loader,train,infer")
+    ap.add_argument("--pcpnet", type=Path,
+                    help="JSON lines of bench/pcpnet_reference.py: the x_pcpnet reference "
+                         "(default: the figures recorded in PCPNET)")
     args = ap.parse_args(argv)
     configs = [c for c in args.configs.split(",") if c]
     if args.quick:
@@ -246,8 +267,10 @@ def main(argv: list[str] | None = None) -> None:
     bad = set(configs) - set(CONFIGS)
     if bad:
         ap.error(f"unknown configs {sorted(bad)}; choose from {CONFIGS}")
+    reference = pcpnet_reference(args.pcpnet)
     info = {"machine": machine(), "jax": jax.__version__,
-            "xla_flags": os.environ.get("XLA_FLAGS", ""), "dtype": args.dtype}
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "dtype": args.dtype,
+            "pcpnet_reference": str(args.pcpnet) if args.pcpnet else "recorded"}
 
     def emit(figure, config, value, unit, fraction=None, **extra):
         record = {"figure": figure, "config": config, "value": round(float(value), 4),
@@ -309,15 +332,15 @@ def main(argv: list[str] | None = None) -> None:
             rate, fwd_flops = rates[best]
             emit("flops_per_patch", name, fwd_flops, "FLOP", None, mode="inference forward",
                  params=netsize.count_params(variables["params"]))
-            ref = {"paper-multi": PCPNET["infer_multi"],
-                   "pcpnet-equivalent": PCPNET["infer_single"]}.get(name)
+            ref = {"paper-multi": reference.get("infer_multi"),
+                   "pcpnet-equivalent": reference.get("infer_single")}.get(name)
             emit("infer_patches_per_s", name, rate, "patches/s", fwd_flops * rate / 1e9 / peak,
                  layout=best, all_layouts={b: round(r, 1) for b, (r, _) in rates.items()},
                  **({"x_pcpnet": round(rate / ref, 2)} if ref else {}))
         if "train" not in skip:
             batch = config.train.batch_size
             rate, step_flops, executed = train_rate(config, batch=batch, repeats=args.repeats)
-            ref = PCPNET["train_single"] if name == "pcpnet-equivalent" else None
+            ref = reference.get("train_single") if name == "pcpnet-equivalent" else None
             emit("train_patches_per_s", name, rate, "patches/s", step_flops * rate / 1e9 / peak,
                  batch_size=batch, step_flops_per_patch=round(step_flops),
                  executed_flops_per_patch=round(executed),
