@@ -5,10 +5,11 @@ https://github.com/paulguerrero/pcpnet, not shipped here: pass its folder) is ti
 ``train_pcpnet.py`` runs it: train mode, ``zero_grad``, the forward pass, its default loss
 (``ms_euclidean`` on unoriented normals, the prediction rotated back by the point
 transformer's matrix), ``backward`` and ``optim.SGD(lr=1e-4, momentum=0.9)``; inference in
-eval mode under ``torch.no_grad``. Patches are 500 points drawn in the unit ball (the cost
-does not depend on the values). Prints one JSON line per figure, medians over repeats after
-a warm-up, in the form of `bench/throughput.py`; ``bench/throughput.py --pcpnet FILE`` takes
-them as its ``x_pcpnet`` reference in place of the recorded figures.
+eval mode under ``torch.no_grad``. Patches are `throughput.random_batch`'s, 500 points in
+the unit ball (the cost does not depend on the values). Prints one JSON line per figure,
+medians over repeats after a warm-up, in the form of `bench/throughput.py`;
+``bench/throughput.py --pcpnet FILE`` takes them as its ``x_pcpnet`` reference in place of
+the recorded figures.
 
 Unless ``--torch-only``, each of ``--rounds`` rounds also times `bench/throughput.py`'s
 ``pcpnet-equivalent`` config (the same network in jaxnormals: point and feature transformers,
@@ -31,12 +32,12 @@ import json
 import os
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import throughput  # noqa: E402  (bench/throughput.py)
 from sampler import machine  # noqa: E402  (bench/sampler.py)
 
 POINTS_PER_PATCH = 500
@@ -53,14 +54,11 @@ def load_pcpnet(folder: Path):
 
 
 def rate(run_steps, steps: int, patches_per_step: int, repeats: int) -> float:
-    """Median patches/s of `repeats` timings of `steps` calls, after two warm-up calls."""
+    """Patches/s of `steps` calls, from the median of `repeats` timings after two warm-up
+    calls (`throughput.median_time`)."""
     run_steps(2)
-    rates = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run_steps(steps)
-        rates.append(steps * patches_per_step / (time.perf_counter() - start))
-    return statistics.median(rates)
+    seconds = throughput.median_time(lambda: run_steps(steps), repeats=repeats, warmup=0)
+    return steps * patches_per_step / seconds
 
 
 def unit_of(figure: str) -> str:
@@ -75,13 +73,12 @@ def torch_runners(pcpnet, *, batch: int, infer_batch: int):
     torch.set_num_threads(os.cpu_count() or 1)
     net = pcpnet.PCPNet(num_points=POINTS_PER_PATCH, output_dim=3)
     optimizer = torch.optim.SGD(net.parameters(), lr=1e-4, momentum=0.9)
-    rng = np.random.default_rng(0)
+    config = throughput.make_config("pcpnet-equivalent")
 
     def patches(n: int) -> torch.Tensor:
-        directions = rng.normal(size=(n, POINTS_PER_PATCH, 3))
-        directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
-        radii = rng.uniform(size=(n, POINTS_PER_PATCH, 1)) ** (1 / 3)
-        return torch.from_numpy((directions * radii).astype(np.float32)).transpose(2, 1)
+        # throughput.random_batch's (n, 1, 500, 3) patches as PCPNet's (n, 3, 500).
+        cut = np.asarray(throughput.random_batch(config, n).patches)[:, 0]
+        return torch.from_numpy(np.ascontiguousarray(cut.transpose(0, 2, 1)))
 
     train_points, infer_points = patches(batch), patches(infer_batch)
     target = torch.nn.functional.normalize(torch.randn(batch, 3), dim=1)
@@ -111,7 +108,6 @@ def jax_runners(layouts: str):
     """(train_steps, train batch, [(infer_steps, batch, layout)]) of `bench/throughput.py`'s
     pcpnet-equivalent config, compiled once."""
     import jax
-    import throughput
 
     from jaxnormals import nets
     from jaxnormals.training import create_train_state, make_train_step

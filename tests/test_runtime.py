@@ -89,7 +89,8 @@ def _thp(tmp_path, text):
     return str(path)
 
 
-@pytest.mark.skipif(not GLIBC or runtime._glibc_version() < (2, 35), reason="glibc >= 2.35")
+@pytest.mark.skipif(not GLIBC or (runtime._glibc_version() or (0, 0)) < (2, 35),
+                    reason="glibc >= 2.35")
 def test_huge_pages_are_wanted_only_in_madvise_mode_and_once(tmp_path):
     madvise = _thp(tmp_path, "always [madvise] never\n")
     assert runtime.huge_pages_wanted({}, thp_file=madvise)
