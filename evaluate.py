@@ -5,10 +5,14 @@
     python evaluate.py --data pcpnet/ --testset testset_all.txt --ckpt runs/A
     python evaluate.py --baselines-only                              # PCA and jet only
     python evaluate.py --ckpt runs/A --radii 0.03,0.04 --testset validationset_whitenoise.txt
+    python evaluate.py --data pcpnet/ --ckpt default --normals "DISE=out/dise"  # a peer's files
 
 Baselines: ``--baselines pca,jet`` is the default whether or not checkpoints are given (they
 are cheap at the .pidx points and belong beside the model in the table); ``--baselines none``
-skips them. Without ``--ckpt`` only the baselines run. Each baseline is swept over
+skips them. Without ``--ckpt`` only the baselines run. ``--normals NAME=DIR`` (repeatable)
+scores normals computed elsewhere as a column NAME: DIR holds ``<shape>.normals`` for every
+listed shape, one "nx ny nz" line per point of the cloud or per ``.pidx`` point (PCPNet's
+formats; the row count decides). Each baseline is swept over
 ``--k-sweep`` and reported at the k with the lowest Average. Results go to ``--out``
 (default ``results/<ckpt name>``, or ``results/baselines``); see ``jaxnormals.evaluation``.
 """
@@ -33,6 +37,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--ckpt", action="append", default=[], metavar="RUN",
                    help="training run or checkpoint folder, or 'default' for the shipped weights "
                         "(repeat to compare models)")
+    p.add_argument("--normals", action="append", default=[], metavar="NAME=DIR",
+                   help="also score the normals in DIR/<shape>.normals (one row per point "
+                        "or per .pidx point) as the column NAME (repeatable)")
     p.add_argument("--data", default=None, metavar="DIR",
                    help="PCPNet-layout folder (default: the built-in benchmark)")
     p.add_argument("--testset", default="testset_all.txt", metavar="LIST",
@@ -71,14 +78,44 @@ def _csv(text: str, flag: str, cast: type = int) -> tuple:
         raise ConfigError(f"{flag} expects comma-separated {kind}, got {text!r}") from None
 
 
+def _normals_method(spec: str):
+    """``"NAME=DIR"`` -> the stored-normals method; a ConfigError naming --normals otherwise.
+
+    NAME may hold '=' (``"DISE (k=64)=out/dise"``): the split is at the last '=' whose right
+    side is a folder (at the last '=' when none is).
+    """
+    from jaxnormals import evaluation
+
+    cuts = [i for i, ch in enumerate(spec) if ch == "="]
+    cut = next((i for i in reversed(cuts) if os.path.isdir(spec[i + 1:])), cuts[-1] if cuts
+               else -1)
+    name, folder = spec[:cut], spec[cut + 1:]
+    if cut < 0 or not name.strip() or not folder.strip():
+        raise ConfigError(f"--normals expects NAME=DIR, got {spec!r}")
+    try:
+        return evaluation.normals_folder_method(folder, name=name.strip())
+    except ConfigError as exc:
+        raise ConfigError(f"--normals {spec}: {exc}") from None
+
+
+def _check_stored(stored: list, data: str | os.PathLike, testset: str) -> None:
+    """Every listed shape has a file in every --normals folder (before any work)."""
+    from jaxnormals import evaluation
+    from jaxnormals.io import read_shape_list
+
+    names = read_shape_list(os.path.join(data, testset), check_exists=True)
+    for m in stored:
+        evaluation.check_normals_folder(m.fingerprint["normals_folder"], names, method=m.name)
+
+
 def run(args: argparse.Namespace) -> int:
     """Runs the evaluation described by parsed arguments; returns the exit code."""
     from jaxnormals import baselines, evaluation
     from jaxnormals.datasets import ensure_builtin
 
     # Every argument is checked here, before a model is loaded or a benchmark built.
-    if args.baselines_only and args.ckpt:
-        raise ConfigError("--baselines-only cannot be combined with --ckpt")
+    if args.baselines_only and (args.ckpt or args.normals):
+        raise ConfigError("--baselines-only cannot be combined with --ckpt or --normals")
     kinds = [] if args.baselines.strip().lower() == "none" else \
         [b.strip().lower() for b in args.baselines.split(",") if b.strip()]
     unknown = [b for b in kinds if b not in evaluation.BASELINE_KINDS]
@@ -87,8 +124,9 @@ def run(args: argparse.Namespace) -> int:
                           f"{', '.join(evaluation.BASELINE_KINDS)} or 'none'")
     if args.radii is not None and not args.ckpt:
         raise ConfigError("--radii applies to checkpoints: give --ckpt RUN")
-    if not args.ckpt and not kinds:
-        raise ConfigError("nothing to evaluate: give --ckpt RUN or some --baselines")
+    if not args.ckpt and not kinds and not args.normals:
+        raise ConfigError("nothing to evaluate: give --ckpt RUN, --normals NAME=DIR or some "
+                          "--baselines")
     k_sweep = baselines.DEFAULT_K_SWEEP if args.k_sweep is None else \
         _csv(args.k_sweep, "--k-sweep")
     if kinds and min(k_sweep, default=0) < 3:
@@ -99,6 +137,9 @@ def run(args: argparse.Namespace) -> int:
                                                    "list file")):
             if not (os.path.isdir(path) if what == "folder" else os.path.isfile(path)):
                 raise ConfigError(f"--data/--testset: {what} {path} does not exist")
+    stored = [_normals_method(spec) for spec in args.normals]
+    if args.data is not None and stored:
+        _check_stored(stored, args.data, args.testset)
     methods = []
     if args.ckpt:
         from jaxnormals.inference import at_radii, load_model
@@ -123,6 +164,9 @@ def run(args: argparse.Namespace) -> int:
                                                    batch_size=args.batch_size, seed=args.seed))
     data = args.data if args.data is not None else ensure_builtin(
         progress=not args.no_progress)
+    if args.data is None and stored:
+        _check_stored(stored, data, args.testset)
+    methods += stored
     out = args.out or os.path.join(
         "results", "+".join(m.slug for m in methods) if methods else "baselines")
     start = time.perf_counter()

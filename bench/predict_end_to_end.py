@@ -6,7 +6,7 @@
 Prints one JSON line: the command's wall time, points/s and peak resident memory (the
 predict process alone, from its rusage), the share of points the fast path took, and the
 accuracy (angle RMSE in degrees against the mesh's face normals, at `--check` random points)
-of the fast path's output against the full network (``--fast-variation 0``) on the same
+of the command's output against the network everywhere (the ``exact`` preset) on the same
 points of the same cloud.
 """
 
@@ -47,7 +47,7 @@ def main() -> None:
     p.add_argument("--no-full", action="store_true", help="skip the full-network comparison")
     p.add_argument("--workdir", type=Path, default=None, help="keep the clouds here")
     p.add_argument("--predict-args", default="",
-                   help="more arguments of the predict command, e.g. '--wide-variation 0'")
+                   help="more arguments of the predict command, e.g. '--preset fast'")
     args = p.parse_args()
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="jaxnormals-e2e-"))
@@ -61,10 +61,10 @@ def main() -> None:
     cloud = work / f"cloud{args.points}.npy"
     np.save(cloud, pts.astype(np.float32))
     out = work / f"out{args.points}.npy"
-    command = [sys.executable, "-m", "jaxnormals", "predict", str(cloud), "-o", str(out),
-               "--no-progress"]
+    # Not --quiet: the summary lines are read from stdout (the progress bar goes to stderr).
+    command = [sys.executable, "-m", "jaxnormals", "predict", str(cloud), "-o", str(out)]
     if args.ckpt != "default":
-        command += ["--ckpt", args.ckpt]
+        command += ["--model", args.ckpt]
     command += args.predict_args.split()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
@@ -87,10 +87,12 @@ def main() -> None:
         "fast_rmse_deg": round(_rmse(normals[check], truth[check]), 3),
     }
     if not args.no_full:
-        from jaxnormals import predict
+        from jaxnormals import inference
+        from jaxnormals.options import PredictOptions
 
-        model = predict.resolve_model(None if args.ckpt == "default" else args.ckpt)
-        full = predict.predict_normals(model, pts, check, fast_variation=0.0, share_angle=0.0)
+        model = inference.resolve_model(None if args.ckpt == "default" else args.ckpt)
+        full = inference.cloud_normals(model, pts, PredictOptions(preset="exact"),
+                                       query_indices=check).normals
         record["full_rmse_deg"] = round(_rmse(full, truth[check]), 3)
         record["fast_vs_full_rmse_deg"] = round(_rmse(normals[check], full), 3)
     record["cpus"] = os.cpu_count()

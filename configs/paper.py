@@ -1,4 +1,4 @@
-"""The paper's preset: widths of METHOD.md, SGD lr 1e-4 momentum 0.9, 500 points,
+"""The paper's preset: widths of ../shared/docs/METHOD.md, SGD lr 1e-4 momentum 0.9, 500 points,
 1000 patches per shape per epoch, up to 2000 epochs (a GPU job; see configs/cpu.py)."""
 
 from jaxnormals.config import Config, DataConfig, ModelConfig, TrainConfig

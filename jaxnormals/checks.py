@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 
-from jaxnormals.config import INFERENCE_DTYPES
 from jaxnormals.errors import InputError
 
 __all__ = ["check_cloud", "check_indices", "check_int", "check_patch_overrides"]
@@ -29,19 +28,14 @@ def check_int(value: Any, what: str, least: int, *, name: Name = None) -> int:
 
 
 def check_patch_overrides(*, radius: Any = None, neighbours: Any = None,
-                          fast_variation: Any = None, wide_variation: Any = None,
-                          share_angle: Any = None, dtype: Any = None,
                           name: Name = None) -> None:
-    """Checks the user's overrides of a model's patches, fast path and compute dtype (None:
-    not given).
+    """Checks an override of a model's patches (None: not given); the inference settings'
+    ranges are checked by `config.validate_inference`, the prediction's choices by
+    `options.PredictOptions`.
 
     Args:
       radius: an absolute patch radius, a finite number > 0 (the cloud's units).
       neighbours: a neighbour count, an integer >= 3 (a plane needs 3 points).
-      fast_variation, wide_variation: the fast path's surface-variation thresholds (its
-        small and wide tiers), in [0, 1/3].
-      share_angle: the shared tier's angle, degrees in [0, 90) (0 = off).
-      dtype: the network's compute dtype, one of config.INFERENCE_DTYPES.
       name: the file or cloud name, for messages.
     Raises:
       InputError: the first value out of its range, named.
@@ -51,14 +45,6 @@ def check_patch_overrides(*, radius: Any = None, neighbours: Any = None,
         raise InputError(f"radius must be a finite number > 0, got {radius}", path=name)
     if neighbours is not None:
         check_int(neighbours, "neighbours", 3, name=name)
-    for what, value in (("fast_variation", fast_variation), ("wide_variation", wide_variation)):
-        if value is not None and not 0 <= value <= 1 / 3:
-            raise InputError(f"{what} must be in [0, 1/3], got {value}", path=name)
-    if share_angle is not None and not 0 <= share_angle < 90:
-        raise InputError(f"share_angle must be in [0, 90) degrees (0 = off), got "
-                         f"{share_angle}", path=name)
-    if dtype is not None and dtype not in INFERENCE_DTYPES:
-        raise InputError(f"dtype must be one of {INFERENCE_DTYPES}, got {dtype!r}", path=name)
 
 
 def check_cloud(points: Any, normals: Any = None, *, name: Name = None, extent: bool = True,

@@ -22,6 +22,7 @@ from typing import Any
 from jaxnormals.errors import ConfigError
 
 POOLINGS = ("max", "mean", "plane_weighted")
+NORMAL_HEADS = ("regress", "weighted_fit")
 NORMAL_LOSSES = ("euclidean", "squared")
 OPTIMIZERS = ("sgd", "adam", "adamw")
 SCHEDULES = ("constant", "cosine")
@@ -70,6 +71,15 @@ class ModelConfig:
     plane_classifier: bool = True
     # Normal regression head widths on the global feature; then 3 outputs.
     head_widths: tuple[int, ...] = (512, 256)
+    # Where each scale's normal comes from: "regress" (the paper's: the head above on the
+    # global feature) or "weighted_fit" (a weighted least-squares plane through the patch,
+    # each point weighted by the classifier's main-plane probability: the smallest
+    # eigenvector of the weighted covariance, `geometry.weighted_plane_normal`; needs
+    # plane_classifier). The normal loss then trains the classifier's logits too.
+    normal_head: str = "regress"
+    # weighted_fit only: add the head's output (a learned correction, zero at
+    # initialisation) to the fitted normal in the canonical frame before normalising.
+    fit_residual: bool = False
     # Scale Estimation Network widths on the S concatenated global features; then S logits.
     gate_widths: tuple[int, ...] = (512, 256)
     # Compute dtype of the matmuls ("float32" or "bfloat16"); parameters stay float32.
@@ -105,6 +115,13 @@ def same_parameters(a: ModelConfig, b: ModelConfig) -> bool:
 # tree does not depend on them, so a network trained with one patch rule can start
 # training (--init-from) or run (inference.at_radii) with another.
 PATCH_FIELDS = ("scales", "num_points", "neighbourhood", "neighbours")
+
+
+# ModelConfig fields that choose how each scale's normal is computed from the features: a
+# run with one normal head can start training (--init-from) with another; the variables
+# both trees hold (transformer, backbone, classifier, gate, the head's MLP) carry over and
+# the rest starts as initialised (training's `_init_from_runs`).
+HEAD_FIELDS = ("normal_head", "fit_residual")
 
 
 def same_network(a: ModelConfig, b: ModelConfig) -> bool:
@@ -206,6 +223,11 @@ class InferenceConfig:
     # "bfloat16", or "auto": bfloat16 where the hardware has fast bf16 matmuls (a GPU or TPU,
     # a CPU with AMX or AVX512-BF16), else float32 (inference.prediction.compute_dtype).
     dtype: str = "model"
+    # Query points per chunk of the network stage (bounds memory; does not change the
+    # result).
+    chunk_size: int = 100_000
+    # Neighbours of each point in the graph of the consistent (MST) orientation.
+    orient_neighbours: int = 10
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,6 +265,15 @@ def validate(config: Config) -> Config:
         raise ConfigError(f"model.pooling must be one of {POOLINGS}, got {m.pooling!r}")
     if m.pooling == "plane_weighted" and not m.plane_classifier:
         raise ConfigError("model.pooling='plane_weighted' needs model.plane_classifier=true")
+    if m.normal_head not in NORMAL_HEADS:
+        raise ConfigError(f"model.normal_head must be one of {NORMAL_HEADS}, "
+                          f"got {m.normal_head!r}")
+    if m.normal_head == "weighted_fit" and not m.plane_classifier:
+        raise ConfigError("model.normal_head='weighted_fit' weights the fit by the classifier: "
+                          "it needs model.plane_classifier=true")
+    if m.fit_residual and m.normal_head != "weighted_fit":
+        raise ConfigError("model.fit_residual corrects a fitted normal: it needs "
+                          "model.normal_head='weighted_fit'")
     if m.dtype not in DTYPES:
         raise ConfigError(f"model.dtype must be one of {DTYPES}, got {m.dtype!r}")
     for field in ("stn_point_widths", "stn_fc_widths", "point_widths_1", "point_widths_2",
@@ -274,18 +305,27 @@ def validate(config: Config) -> Config:
                           f"{t.checkpoint_every_minutes}")
     if t.learning_rate <= 0:
         raise ConfigError(f"train.learning_rate must be > 0, got {t.learning_rate}")
-    if config.inference.dtype not in INFERENCE_DTYPES:
-        raise ConfigError(f"inference.dtype must be one of {INFERENCE_DTYPES}, got "
-                          f"{config.inference.dtype!r}")
+    validate_inference(config.inference)
+    if t.init_from and len(t.init_from) not in (1, len(m.scales)):
+        raise ConfigError(
+            f"train.init_from names {len(t.init_from)} runs but model.scales has "
+            f"{len(m.scales)}: give one single-scale run per scale, in the same order, "
+            f"or one run trained at all of these scales")
+    return config
+
+
+def validate_inference(i: InferenceConfig) -> InferenceConfig:
+    """Checks every InferenceConfig field's range (the one place they are checked); raises
+    ConfigError naming the field. Returns `i`."""
+    if i.dtype not in INFERENCE_DTYPES:
+        raise ConfigError(f"inference.dtype must be one of {INFERENCE_DTYPES}, got {i.dtype!r}")
     for field in ("fast_variation", "wide_variation"):
-        if not 0 <= getattr(config.inference, field) <= 1 / 3:
+        if not 0 <= getattr(i, field) <= 1 / 3:
             raise ConfigError(f"inference.{field} must be in [0, 1/3], got "
-                              f"{getattr(config.inference, field)}")
+                              f"{getattr(i, field)}")
     for field in ("fast_neighbours", "wide_neighbours"):
-        if getattr(config.inference, field) < 3:
-            raise ConfigError(f"inference.{field} must be >= 3, got "
-                              f"{getattr(config.inference, field)}")
-    i = config.inference
+        if getattr(i, field) < 3:
+            raise ConfigError(f"inference.{field} must be >= 3, got {getattr(i, field)}")
     if not 0 <= i.share_angle < 90:
         raise ConfigError(f"inference.share_angle must be in [0, 90) degrees (0 = off), got "
                           f"{i.share_angle}")
@@ -294,12 +334,12 @@ def validate(config: Config) -> Config:
         raise ConfigError(f"inference.share_stride must be >= 2, share_neighbours >= 1 and "
                           f"share_min_anchors in [1, share_neighbours], got {i.share_stride}, "
                           f"{i.share_neighbours}, {i.share_min_anchors}")
-    if t.init_from and len(t.init_from) not in (1, len(m.scales)):
-        raise ConfigError(
-            f"train.init_from names {len(t.init_from)} runs but model.scales has "
-            f"{len(m.scales)}: give one single-scale run per scale, in the same order, "
-            f"or one run trained at all of these scales")
-    return config
+    if i.chunk_size < 1:
+        raise ConfigError(f"inference.chunk_size must be >= 1, got {i.chunk_size}")
+    if i.orient_neighbours < 1:
+        raise ConfigError(f"inference.orient_neighbours must be >= 1, got "
+                          f"{i.orient_neighbours}")
+    return i
 
 
 def knn_neighbour_counts(model: ModelConfig) -> tuple[int, ...]:
@@ -312,7 +352,8 @@ def knn_neighbour_counts(model: ModelConfig) -> tuple[int, ...]:
 
 
 def default_theta(scale: float) -> float:
-    """METHOD.md's LPFC threshold of a scale: 0.8 for scales <= 0.03 (weaker), 0.5 above.
+    """The LPFC threshold of a scale (../shared/docs/METHOD.md): 0.8 for scales <= 0.03
+    (weaker), 0.5 above.
 
     Args:
       scale: patch radius as a fraction of the bounding-box diagonal (1e-9 tolerance, so

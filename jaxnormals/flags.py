@@ -12,9 +12,9 @@ import math
 from collections.abc import Callable
 from importlib import metadata
 
-__all__ = ["add_distributed", "add_version", "check_distributed", "column_names", "comma_list",
-           "finite_float", "non_negative_int", "positive_float", "positive_int", "version",
-           "viewpoint"]
+__all__ = ["add_distributed", "add_distributed_value", "add_version", "check_distributed",
+           "column_names", "comma_list", "distributed_value", "finite_float",
+           "non_negative_int", "positive_float", "positive_int", "version", "viewpoint"]
 
 
 def version() -> str:
@@ -52,6 +52,35 @@ def add_distributed(parser: argparse.ArgumentParser, *, work: str) -> None:
                         help="with --distributed: the number of processes")
     parser.add_argument("--process-id", type=non_negative_int, default=None, metavar="I",
                         help="with --distributed: this process's index, 0 to P-1")
+
+
+def distributed_value(text: str) -> tuple[str | None, int | None, int | None]:
+    """``auto`` or ``HOST:PORT,P,I`` -> (coordinator, processes, process id); auto: (None,
+    None, None), from the environment or the cluster."""
+    if text.strip().lower() == "auto":
+        return None, None, None
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 3 or ":" not in parts[0]:
+        raise argparse.ArgumentTypeError(f"expected auto or HOST:PORT,P,I (the coordinator, "
+                                         f"the number of processes, this process's index), "
+                                         f"got {text!r}")
+    processes = positive_int(parts[1])
+    index = non_negative_int(parts[2])
+    if index >= processes:
+        raise argparse.ArgumentTypeError(f"the process index {index} must be below the number "
+                                         f"of processes {processes}")
+    return parts[0], processes, index
+
+
+def add_distributed_value(parser: argparse.ArgumentParser, *, work: str) -> None:
+    """Adds ``--distributed [auto | HOST:PORT,P,I]``: one option for the multi-process run
+    (see `jaxnormals.distributed.initialize`); ``args.distributed`` is None or
+    `distributed_value`'s triple."""
+    parser.add_argument(
+        "--distributed", nargs="?", const=(None, None, None), default=None,
+        type=distributed_value, metavar="HOST:PORT,P,I",
+        help=f"share {work} over the processes of a run: process 0's address, their "
+             f"number, this one's index (alone: from JAX_* variables or the cluster)")
 
 
 def check_distributed(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:

@@ -1,12 +1,20 @@
-"""Differentiable geometry in JAX: safe normalisation and quaternion rotations."""
+"""Differentiable geometry in JAX: safe normalisation, quaternion rotations, and weighted
+least-squares planes (the smallest eigenvector of a 3 x 3 covariance, with a gradient that
+stays finite at repeated eigenvalues)."""
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
 
 # Below this squared length a vector is treated as zero (no division, no NaN gradient).
 _TINY = 1e-12
+# `smallest_eigenvector`'s gradient: eigenvalue gaps smaller than this fraction of the
+# covariance's trace are softened (1/d becomes d / (d^2 + (eps tr C)^2)), so that repeated
+# eigenvalues, where the eigenvector is not unique, give bounded gradients, not inf or NaN.
+EIGEN_GAP_EPS = 1e-3
 
 
 def safe_norm(x: jnp.ndarray, *, axis: int = -1, keepdims: bool = False) -> jnp.ndarray:
@@ -88,3 +96,68 @@ def pca_frame(points: jnp.ndarray) -> jnp.ndarray:
     frame = vectors[..., ::-1]
     flip = jnp.where(jnp.linalg.det(frame) < 0, -1.0, 1.0)
     return frame.at[..., :, 2].multiply(flip[..., None])
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def smallest_eigenvector(cov: jnp.ndarray, gap_eps: float = EIGEN_GAP_EPS) -> jnp.ndarray:
+    """Unit eigenvector of the smallest eigenvalue of symmetric 3 x 3 matrices.
+
+    Its sign is LAPACK's (arbitrary). The gradient is first-order perturbation theory,
+    dv_0 = sum_{j>0} v_j (v_j^T dC v_0) / (l_0 - l_j), with each 1 / d softened to
+    d / (d^2 + (gap_eps tr C)^2): equal to the exact gradient where the gaps are large
+    against gap_eps tr C, bounded (not inf or NaN) where the two smallest eigenvalues
+    meet (a line or a blob rather than a plane).
+
+    Args:
+      cov: (..., 3, 3) symmetric positive semi-definite matrices (only their lower
+        triangle is read, as `jnp.linalg.eigh` does).
+      gap_eps: the softening, a fraction of the trace (unitless).
+    Returns:
+      (..., 3) unit vectors.
+    """
+    return jnp.linalg.eigh(cov)[1][..., :, 0]
+
+
+def _smallest_eigenvector_fwd(cov, gap_eps):
+    values, vectors = jnp.linalg.eigh(cov)  # ascending
+    return vectors[..., :, 0], (values, vectors, jnp.trace(cov, axis1=-2, axis2=-1))
+
+
+def _smallest_eigenvector_bwd(gap_eps, residuals, g):
+    values, vectors, trace = residuals
+    gap = values[..., :1] - values  # (..., 3): l_0 - l_j, 0 for j = 0
+    soft = jnp.square(gap_eps * trace)[..., None] + _TINY
+    coeff = jnp.einsum("...ij,...i->...j", vectors, g) * gap / (jnp.square(gap) + soft)
+    v0 = vectors[..., :, 0]
+    grad = jnp.einsum("...j,...ij,...k->...ik", coeff, vectors, v0)  # sum_j c_j v_j v_0^T
+    return (0.5 * (grad + jnp.swapaxes(grad, -1, -2)),)
+
+
+smallest_eigenvector.defvjp(_smallest_eigenvector_fwd, _smallest_eigenvector_bwd)
+
+
+def weighted_plane_normal(points: jnp.ndarray, weights: jnp.ndarray, *,
+                          gap_eps: float = EIGEN_GAP_EPS) -> jnp.ndarray:
+    """Normals of weighted least-squares planes (weighted PCA), differentiable in both inputs.
+
+    The plane through the weighted centroid c = sum_k w_k p_k / sum_k w_k that minimises
+    sum_k w_k <p_k - c, n>^2: n is the smallest eigenvector of the weighted covariance
+    (`smallest_eigenvector`). Scaling all weights of a patch, repeating its points, or
+    reordering them leaves n unchanged; equal weights give the PCA normal.
+
+    Args:
+      points: (..., K, 3) float32 points (any units; a patch in the unit ball here).
+      weights: (..., K) non-negative weights (the classifier's probabilities).
+      gap_eps: see `smallest_eigenvector`.
+    Returns:
+      (..., 3) unit normals, unoriented (sign arbitrary); the zero vector, with finite
+      gradients, where the weighted points have no spread (all weights zero, or all
+      points at one place: an isolated point's patch), so that callers can detect it.
+    """
+    weights = weights[..., None]
+    total = jnp.sum(weights, axis=-2, keepdims=True) + _TINY
+    centre = jnp.sum(weights * points, axis=-2, keepdims=True) / total
+    centred = points - centre
+    cov = jnp.einsum("...ki,...kj->...ij", weights * centred, centred) / total
+    spread = jnp.trace(cov, axis1=-2, axis2=-1)[..., None]
+    return jnp.where(spread > _TINY, smallest_eigenvector(cov, gap_eps), 0.0)

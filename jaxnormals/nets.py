@@ -12,6 +12,9 @@ Public API, pure functions of a variables pytree ``{"params": ..., "batch_stats"
 Every scale has its own subnetwork of the same structure; their parameters are stacked
 on a leading axis of size S and applied with one `vmap`, so S = 1 is the single-scale
 network and a multi-scale model is initialised by stacking single-scale checkpoints.
+
+The inference-only speed paths (folded BatchNorm, distinct points, chunks) live in
+`jaxnormals.inference_nets`; this module holds the model.
 """
 
 from __future__ import annotations
@@ -25,11 +28,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnormals import pooling
+from jaxnormals import inference_nets, pooling
 from jaxnormals.config import ModelConfig
 from jaxnormals.errors import InputError
-from jaxnormals.geometry import normalize, pca_frame, quaternion_to_matrix
-from jaxnormals.precision import bf16_dot_general, rounded_dot
+from jaxnormals.geometry import normalize, pca_frame, quaternion_to_matrix, weighted_plane_normal
+from jaxnormals.precision import bf16_dot_general
 
 Variables = dict[str, Any]
 
@@ -89,14 +92,10 @@ class SharedMLP(nn.Module):
                     _BatchNormParams(width, self.momentum, name=f"BatchNorm_{i}"),
                     dtype=self.dtype, relu=self.last_activation)
             if fold and self.pool_max and i == last:
-                # max_k (x_k W + b) = max_k (x_k W) + b, and ReLU and rounding commute with
-                # the max (all monotone): they act on the (B, W) maximum instead of on the
-                # (B, K, W) products (bit-identical; the widest activation's epilogue).
-                kernel, bias = _folded_affine(self.variables, i)
-                x = jnp.max(rounded_dot(x, kernel, self.dtype), axis=-2) + bias
-                return (nn.relu(x) if self.last_activation else x).astype(self.dtype)
+                return inference_nets.folded_pooled_dense_bn(
+                    x, self.variables, i, self.dtype, relu=self.last_activation)
             if fold:
-                x = _folded_dense_bn(x, self.variables, i, self.dtype)
+                x = inference_nets.folded_dense_bn(x, self.variables, i, self.dtype)
             else:
                 x = _dense(width, self.dtype, train, name=f"Dense_{i}")(x)
                 x = nn.BatchNorm(use_running_average=not train, momentum=self.momentum,
@@ -171,27 +170,6 @@ def _pooled_dense_bn_train(x: jnp.ndarray, dense: tuple[jnp.ndarray, jnp.ndarray
     return (nn.relu(y) if relu else y).astype(stats_dtype)  # float32, as training keeps
 
 
-def _folded_affine(variables: Any, i: int) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Dense_i then BatchNorm_i (running statistics) of `SharedMLP`'s variables as one affine
-    map (kernel (C, W), bias (W,)), float32: BN(xW + b) = x (W s) + (b - mean) s + beta with
-    s = gamma / sqrt(var + eps) (flax's default eps, 1e-5)."""
-    dense = variables["params"][f"Dense_{i}"]
-    bn_params = variables["params"][f"BatchNorm_{i}"]
-    stats = variables["batch_stats"][f"BatchNorm_{i}"]
-    scale = bn_params["scale"] * jax.lax.rsqrt(stats["var"] + 1e-5)
-    return dense["kernel"] * scale, (dense["bias"] - stats["mean"]) * scale + bn_params["bias"]
-
-
-def _folded_dense_bn(x: jnp.ndarray, variables: Any, i: int, dtype: Any) -> jnp.ndarray:
-    """Dense_i then BatchNorm_i (running statistics) as one affine map: (..., C) -> (..., W).
-
-    The product takes `dtype` inputs and accumulates and adds the bias in float32
-    (`rounded_dot`), then rounds to `dtype`.
-    """
-    kernel, bias = _folded_affine(variables, i)
-    return (rounded_dot(x, kernel, dtype) + bias).astype(dtype)
-
-
 class QuaternionTransformer(nn.Module):
     """PCPNet's quaternion spatial transformer: (B, K, 3) patches -> (B, 3, 3) rotations.
 
@@ -251,13 +229,8 @@ class PlaneClassifier(nn.Module):
         width, *rest = c.classifier_widths
         if not train and not self.is_initializing():
             # Inference: BatchNorm's running statistics folded into both products.
-            p, stats = self.variables["params"], self.variables["batch_stats"]["BatchNorm_0"]
-            scale = p["BatchNorm_0"]["scale"] * jax.lax.rsqrt(stats["var"] + 1e-5)
-            shift = (p["point_in"]["bias"] - stats["mean"]) * scale + p["BatchNorm_0"]["bias"]
-            per_patch = rounded_dot(global_feat, p["global_in"]["kernel"] * scale, dtype) + shift
-            h = (rounded_dot(point_feats, p["point_in"]["kernel"] * scale, dtype)
-                 + per_patch[..., None, :])
-            h = nn.relu(h).astype(dtype)
+            h = inference_nets.folded_classifier_input(self.variables, point_feats,
+                                                       global_feat, dtype)
         else:
             h = (_dense(width, dtype, train, name="point_in")(point_feats)
                  + _dense(width, dtype, train, use_bias=False, name="global_in")(global_feat)[
@@ -268,6 +241,15 @@ class PlaneClassifier(nn.Module):
         h = SharedMLP(tuple(rest), dtype, c.bn_momentum)(h, train)
         return nn.Dense(1, dtype=_activation_dtype(dtype, train), name="logit")(h)[
             ..., 0].astype(jnp.float32)
+
+
+def _fitted_normal(canonical: jnp.ndarray, logits: jnp.ndarray) -> jnp.ndarray:
+    """The `normal_head="weighted_fit"` normal: the least-squares plane of the (B, K, 3)
+    canonical patch points weighted by their (B, K) main-plane probabilities, as a (B, 3)
+    unit vector in that frame, oriented to z >= 0 (so that a residual added to it has one
+    meaning; with the PCA frame, the side of the unweighted PCA normal)."""
+    fitted = weighted_plane_normal(canonical.astype(jnp.float32), jax.nn.sigmoid(logits))
+    return jnp.where(fitted[..., 2:] < 0, -fitted, fitted)
 
 
 class SingleScaleNet(nn.Module):
@@ -312,13 +294,21 @@ class SingleScaleNet(nn.Module):
             pooled = (jnp.sum(weights * deep_feats, axis=-2)
                       / (jnp.sum(weights, axis=-2) + 1e-3))
 
-        h = SharedMLP(c.head_widths, dtype, c.bn_momentum, name="head")(pooled, train)
-        head_init = {}
-        if c.pca_frame:  # start at the PCA normal: (0, 0, 1) in the PCA frame
-            head_init = dict(kernel_init=nn.initializers.zeros,
-                             bias_init=lambda *_: jnp.array([0.0, 0.0, 1.0], jnp.float32))
-        canonical_normal = nn.Dense(3, dtype=jnp.float32, name="normal_out", **head_init)(
-            h.astype(jnp.float32))
+        if c.normal_head == "weighted_fit":
+            canonical_normal = _fitted_normal(canonical, logits)
+            if c.fit_residual:
+                h = SharedMLP(c.head_widths, dtype, c.bn_momentum, name="head")(pooled, train)
+                canonical_normal = canonical_normal + nn.Dense(
+                    3, dtype=jnp.float32, kernel_init=nn.initializers.zeros,
+                    name="residual_out")(h.astype(jnp.float32))
+        else:
+            h = SharedMLP(c.head_widths, dtype, c.bn_momentum, name="head")(pooled, train)
+            head_init = {}
+            if c.pca_frame:  # start at the PCA normal: (0, 0, 1) in the PCA frame
+                head_init = dict(kernel_init=nn.initializers.zeros,
+                                 bias_init=lambda *_: jnp.array([0.0, 0.0, 1.0], jnp.float32))
+            canonical_normal = nn.Dense(3, dtype=jnp.float32, name="normal_out", **head_init)(
+                h.astype(jnp.float32))
         if c.pca_frame:
             rotation = jnp.einsum("bij,bjk->bik", frame, rotation)
         # Back to the input frame: n @ R^T undoes the patch rotation p @ R.
@@ -357,10 +347,10 @@ class NormalEstimator(nn.Module):
                           variable_axes={"params": 0, "batch_stats": 0},
                           split_rngs={"params": True})
         out = subnets(c, name="scales")(patches, train)
-        return _select_scale(out, c, lambda g: ScaleGate(c, name="gate")(g, train))
+        return select_scale(out, c, lambda g: ScaleGate(c, name="gate")(g, train))
 
 
-def _select_scale(out: dict[str, jnp.ndarray], config: ModelConfig, gate):
+def select_scale(out: dict[str, jnp.ndarray], config: ModelConfig, gate):
     """The model's output from the subnetworks' stacked outputs (B, S, ...): the gate's
     (B, S) logits (`gate` of the (B, S * F) global features; zeros for one scale), the
     normal of the highest-weight scale, and the extras."""
@@ -420,78 +410,25 @@ def apply(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
     alone: each layer is per point and the poolings (max, mean, plane-weighted mean) and
     the PCA frame see the same multiset of points, so the result is the same up to float
     rounding, for D_s / K of the work.
+
+    Inference runs through `inference_nets.apply_inference` (folded BatchNorm, distinct
+    points, chunks: the model's function computed faster).
     """
     check_patches(patches, config)
-    model = build(config)
-    distinct = _check_distinct(distinct_points, config)
-    if distinct is not None:
-        if train:
-            raise ValueError("distinct_points is for inference")
-        return _apply_distinct(variables, patches, config, distinct, chunk_size)
-    if train:
-        if chunk_size is not None:
-            raise ValueError("chunk_size is for inference: BatchNorm's batch statistics in "
-                             "train mode need the whole batch at once")
-        (normal, extras), updates = model.apply(variables, patches, True,
-                                                mutable=["batch_stats"])
-        extras = dict(extras, batch_stats=updates["batch_stats"])
-    else:
-        normal, extras = _in_chunks(lambda x: model.apply(variables, x, False), patches,
-                                    chunk_size)
+    if not train:
+        return inference_nets.apply_inference(variables, patches, config=config,
+                                              chunk_size=chunk_size,
+                                              distinct_points=distinct_points)
+    if inference_nets.check_distinct(distinct_points, config) is not None:
+        raise ValueError("distinct_points is for inference")
+    if chunk_size is not None:
+        raise ValueError("chunk_size is for inference: BatchNorm's batch statistics in "
+                         "train mode need the whole batch at once")
+    (normal, extras), updates = build(config).apply(variables, patches, True,
+                                                    mutable=["batch_stats"])
+    extras = dict(extras, batch_stats=updates["batch_stats"])
     chex.assert_shape(normal, (patches.shape[0], 3))
     return normal, extras
-
-
-def _check_distinct(distinct_points: Sequence[int] | None,
-                    config: ModelConfig) -> tuple[int, ...] | None:
-    """`distinct_points` as a tuple, or None when every scale uses all K points."""
-    if distinct_points is None:
-        return None
-    distinct = tuple(int(d) for d in distinct_points)
-    k = config.num_points
-    if len(distinct) != config.num_scales or any(d < 1 or k % d for d in distinct):
-        raise ValueError(f"distinct_points must give one divisor of K = {k} per scale "
-                         f"({config.num_scales}), got {distinct_points}")
-    return None if all(d == k for d in distinct) else distinct
-
-
-def _apply_distinct(variables: Variables, patches: jnp.ndarray, config: ModelConfig,
-                    distinct: tuple[int, ...], chunk_size: int | None):
-    """Inference with subnetwork s on the first distinct[s] points of its patches: the
-    stacked parameters are sliced per scale (the vmap of `NormalEstimator` needs one K)."""
-    k = config.num_points
-    params, stats = variables["params"], variables.get("batch_stats", {})
-
-    def scale_variables(s: int) -> Variables:
-        return {name: jax.tree.map(lambda x: x[s], tree["scales"])
-                for name, tree in (("params", params), ("batch_stats", stats)) if "scales" in tree}
-
-    def gate_variables() -> Variables:
-        return {name: tree["gate"] for name, tree in (("params", params), ("batch_stats", stats))
-                if "gate" in tree}
-
-    def run(x: jnp.ndarray):
-        outs = []
-        for s, d in enumerate(distinct):
-            out = SingleScaleNet(config).apply(scale_variables(s), x[:, s, :d], False)
-            out["point_logits"] = jnp.tile(out["point_logits"], (1, k // d))
-            outs.append(out)
-        out = {name: jnp.stack([o[name] for o in outs], axis=1) for name in outs[0]}
-        return _select_scale(out, config,
-                             lambda g: ScaleGate(config).apply(gate_variables(), g, False))
-
-    normal, extras = _in_chunks(run, patches, chunk_size)
-    chex.assert_shape(normal, (patches.shape[0], 3))
-    return normal, extras
-
-
-def _in_chunks(fn, patches: jnp.ndarray, chunk: int | None):
-    """fn(patches), or over chunks of `chunk` patches (zero-padded at the end) in a lax.map."""
-    if chunk is None or chunk >= patches.shape[0]:
-        return fn(patches)
-    if chunk < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {chunk}")
-    return pooling.chunked(fn, int(chunk), patches)
 
 
 def stack_subnetworks(single_scale: Sequence[Variables], multi: Variables) -> Variables:

@@ -46,7 +46,8 @@ def expected_param_count(config: ModelConfig) -> int:
         w0 = config.classifier_widths[0]
         per_scale += dense(c1, w0) + dense(c2, w0, bias=False) + 2 * w0
         per_scale += mlp(w0, config.classifier_widths[1:]) + dense(config.classifier_widths[-1], 1)
-    per_scale += mlp(c2, config.head_widths) + dense(config.head_widths[-1], 3)
+    if config.normal_head == "regress" or config.fit_residual:  # a fit alone has no head
+        per_scale += mlp(c2, config.head_widths) + dense(config.head_widths[-1], 3)
     total = config.num_scales * per_scale
     if config.num_scales > 1:
         total += (mlp(config.num_scales * c2, config.gate_widths)

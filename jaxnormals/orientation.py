@@ -15,7 +15,9 @@ over each connected piece of a surface:
    the relative signs along its tree path, computed for all nodes at once by pointer
    jumping over the BFS predecessor array (O(N log depth), vectorised).
 
-:func:`orient_towards` flips every normal to face a viewpoint (e.g. the scanner).
+:func:`orient_towards` flips every normal to face a viewpoint (e.g. the scanner);
+:func:`orient_towards_sensors` flips each to face the sensor of its own scan (a file with
+several scan stations, `io.Cloud.sensors`).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from scipy.spatial import cKDTree
 from jaxnormals.checks import check_cloud
 from jaxnormals.errors import InputError
 
-__all__ = ["check_orientation_args", "orient_mst", "orient_towards"]
+__all__ = ["check_orientation_args", "orient_mst", "orient_towards", "orient_towards_sensors"]
 
 # Added to every MST edge weight: csgraph treats explicit zeros as missing edges.
 _WEIGHT_FLOOR = 1e-9
@@ -79,6 +81,46 @@ def orient_towards(points: np.ndarray, normals: np.ndarray,
     pts, nrm = _check(points, normals)
     view = check_orientation_args(viewpoint=viewpoint)
     facing = np.einsum("nc,nc->n", nrm, view[None, :] - pts)
+    return np.where((facing < 0)[:, None], -nrm, nrm).astype(np.float32)
+
+
+def orient_towards_sensors(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
+                           sensor_index: np.ndarray | None = None) -> np.ndarray:
+    """Flips normals so that each faces its own point's sensor:
+    ``dot(n_i, sensors[sensor_index[i]] - p_i) >= 0``.
+
+    Args:
+      points: (N, 3) float coordinates.
+      normals: (N, 3) float normals (any sign; length is kept).
+      sensors: (S, 3) float sensor positions, in the units of `points`.
+      sensor_index: (N,) int index into `sensors` of each point's sensor, or None when
+        every point belongs to ``sensors[0]``.
+    Returns:
+      (N, 3) float32 normals, each equal to ``n`` or ``-n``.
+    Raises:
+      InputError: no sensor, non-finite positions, an index of the wrong shape or out of
+        range.
+    """
+    pts, nrm = _check(points, normals)
+    try:
+        where = np.asarray(sensors, dtype=np.float64)
+    except (TypeError, ValueError):
+        where = np.zeros((0, 0))
+    if where.ndim != 2 or where.shape[1] != 3 or where.shape[0] < 1 or \
+            not np.isfinite(where).all():
+        raise InputError(f"sensors must be (S, 3) finite positions, S >= 1, got "
+                         f"{getattr(sensors, 'shape', sensors)!r}")
+    if sensor_index is None:
+        index = np.zeros(pts.shape[0], dtype=np.int64)
+    else:
+        index = np.asarray(sensor_index)
+        if index.shape != (pts.shape[0],) or not np.issubdtype(index.dtype, np.integer):
+            raise InputError(f"sensor_index must be ({pts.shape[0]},) integers, got shape "
+                             f"{index.shape} of {index.dtype}")
+        if index.size and (index.min() < 0 or index.max() >= where.shape[0]):
+            raise InputError(f"sensor_index must lie in [0, {where.shape[0]}), got "
+                             f"[{index.min()}, {index.max()}]")
+    facing = np.einsum("nc,nc->n", nrm, where[index] - pts)
     return np.where((facing < 0)[:, None], -nrm, nrm).astype(np.float32)
 
 

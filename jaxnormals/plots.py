@@ -5,6 +5,8 @@
 - :func:`plot_scale_selection`: the scale the gate picked at each point, and its histogram.
 - :func:`plot_plane_patches`: a few patches' points coloured by the predicted and the true
   LPFC main-plane label.
+- :func:`cloud_picture`: a predicted cloud (a user's scan) shaded by its normals from two
+  sides, and coloured by where each normal came from (``jaxnormals predict --picture``).
 
 Every function writes one small PNG (low dpi, at most ``max_points`` points drawn, a
 reproducible random subset when there are more) and returns its path. Figures are built
@@ -14,6 +16,7 @@ module is safe to use from threads and never opens a window.
 
 from __future__ import annotations
 
+import io
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,15 +24,20 @@ from pathlib import Path
 import numpy as np
 from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.colors import BoundaryNorm, ListedColormap, Normalize
+from matplotlib.colors import BoundaryNorm, ListedColormap, Normalize, to_rgb
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from scipy.spatial import cKDTree
 
 from jaxnormals.errors import InputError
+from jaxnormals.io.atomic import atomic_write
 
 __all__ = [
+    "CLOUD_MAX_POINTS",
     "ERROR_CMAP",
     "ERROR_MAX_DEG",
     "MAX_POINTS",
+    "cloud_picture",
     "plot_error_cloud",
     "plot_plane_patches",
     "plot_scale_selection",
@@ -41,6 +49,8 @@ ERROR_MAX_DEG = 60.0
 ERROR_CMAP = "viridis"
 #: Points drawn per picture at most.
 MAX_POINTS = 5000
+#: Points drawn by `cloud_picture` at most (a random subset of a larger cloud).
+CLOUD_MAX_POINTS = 200_000
 _DPI = 72
 #: (first axis, second axis, label) of the two orthographic views: top (x-y), front (x-z).
 _VIEWS = ((0, 1, "top (x, y)"), (0, 2, "front (x, z)"))
@@ -218,3 +228,194 @@ def plot_plane_patches(patches, predicted, labels, path: str | os.PathLike, *, t
     fig.suptitle(f"{title}{extra}\nblue: on the main plane, red: off", fontsize=8)
     fig.subplots_adjust(left=0.0, right=1.0, bottom=0.02, top=1 - 0.35 / p, wspace=0.0)
     return _save(fig, path)
+
+
+# The cloud picture's two cameras: (azimuth, elevation) in degrees, orthographic, looking at
+# the cloud from the front-left and from the back-right, both a little from above.
+_CAMERAS = ((-60.0, 25.0, "front"), (120.0, 25.0, "back"))
+#: The cloud picture's light, in camera coordinates (right, up, towards the viewer).
+_LIGHT = np.array([-0.35, 0.45, 0.82])
+#: Each panel of the cloud picture: its side in pixels, and in inches at the picture's dpi.
+_PANEL_PIXELS = 480
+_PANEL_INCHES = 4.8
+#: Rows checked (finite values) or counted (sources) at a time.
+_CHECK_ROWS = 1 << 20
+#: The widest square a point covers: (2 * _MAX_SPLAT + 1) pixels on a side.
+_MAX_SPLAT = 12
+#: Pixels written per panel at most, all points' squares together.
+_SPLAT_BUDGET = 2_000_000
+_SOURCE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
+                   "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
+
+
+def _camera(azimuth: float, elevation: float) -> np.ndarray:
+    """(3, 3) rows: the camera's right, up and towards-the-viewer axes in cloud coordinates
+    (z up), for a viewer at `azimuth` degrees about z and `elevation` degrees above."""
+    a, e = np.radians(azimuth), np.radians(elevation)
+    towards = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+    right = np.array([-np.sin(a), np.cos(a), 0.0])
+    return np.stack([right, np.cross(towards, right), towards])
+
+
+def _spacing(points: np.ndarray) -> float:
+    """The typical spacing of (M, 3) points: the median distance from up to 2,000 of them to
+    their nearest neighbour (0 for a single point)."""
+    if points.shape[0] < 2:
+        return 0.0
+    probe = points[_subsample(points.shape[0], 2000, 0)]
+    return float(np.median(cKDTree(points).query(probe, k=2)[0][:, 1]))
+
+
+def _render(view: np.ndarray, colour: np.ndarray, *, spacing: float) -> np.ndarray:
+    """(P, P, 3) float RGB image of points seen by an orthographic camera, white background.
+
+    Args:
+      view: (M, 3) camera coordinates (right, up, towards the viewer) of the points.
+      colour: (M, 3) RGB in [0, 1] of each point.
+      spacing: the points' typical spacing (`_spacing`), in the units of `view`.
+
+    Each point covers a square of pixels three times as wide as `spacing`, so a surface
+    shows no holes at any density (within _MAX_SPLAT and _SPLAT_BUDGET); where points
+    overlap, the nearest one to the viewer is shown (a z-buffer).
+    """
+    size = _PANEL_PIXELS
+    low, high = view[:, :2].min(axis=0), view[:, :2].max(axis=0)
+    extent = max(float((high - low).max()), 1e-30)
+    scale = (size - 8) / extent
+    centre = (low + high) / 2
+    col = np.clip(np.rint((view[:, 0] - centre[0]) * scale + size / 2), 0, size - 1)
+    row = np.clip(np.rint((centre[1] - view[:, 1]) * scale + size / 2), 0, size - 1)
+    col, row = col.astype(np.int64), row.astype(np.int64)
+    widest = (np.sqrt(_SPLAT_BUDGET / view.shape[0]) - 1) / 2   # bounds time and memory
+    radius = int(np.clip(np.rint(1.5 * spacing * scale), 0, max(0.0, min(_MAX_SPLAT, widest))))
+    offsets = np.arange(-radius, radius + 1)
+    dx, dy = (d.ravel() for d in np.meshgrid(offsets, offsets))
+    pixel = (np.clip(row[None] + dy[:, None], 0, size - 1) * size
+             + np.clip(col[None] + dx[:, None], 0, size - 1)).ravel()
+    # Each point's rank from the viewer (0 = nearest); every pixel keeps the smallest rank
+    # of the points covering it.
+    nearest_first = np.argsort(-view[:, 2], kind="stable")
+    rank = np.empty(view.shape[0], np.int64)
+    rank[nearest_first] = np.arange(view.shape[0])
+    best = np.full(size * size, view.shape[0], np.int64)
+    np.minimum.at(best, pixel, np.tile(rank, dx.size))
+    covered = best < view.shape[0]
+    image = np.ones((size * size, 3))
+    image[covered] = colour[nearest_first[best[covered]]]
+    return image.reshape(size, size, 3)
+
+
+def _check_cloud_picture(points, normals, sources, source_names, max_points, seed):
+    """The inputs of `cloud_picture` as arrays, or an InputError that says which is wrong."""
+    pts, nrm = np.asarray(points), np.asarray(normals)
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
+        raise InputError(f"points must be (N, 3) with N >= 1, got shape {pts.shape}")
+    if nrm.shape != pts.shape:
+        raise InputError(f"normals must have the points' shape {pts.shape}, got {nrm.shape}")
+    for name, arr in (("points", pts), ("normals", nrm)):
+        if not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
+            raise InputError(f"{name} must be real numbers, got dtype {arr.dtype}")
+        for start in range(0, arr.shape[0], _CHECK_ROWS):   # bounded memory on any cloud
+            bad = ~np.isfinite(arr[start:start + _CHECK_ROWS]).all(axis=1)
+            if bad.any():
+                raise InputError(f"{name} row {start + int(np.argmax(bad))} is not finite")
+    if not isinstance(max_points, int | np.integer) or isinstance(max_points, bool) or \
+            max_points < 1:
+        raise InputError(f"max_points must be an integer >= 1, got {max_points!r}")
+    if not isinstance(seed, int | np.integer) or isinstance(seed, bool):
+        raise InputError(f"seed must be an integer, got {seed!r}")
+    if sources is None:
+        return pts, nrm, None, ()
+    src = np.asarray(sources)
+    if src.shape != pts.shape[:1]:
+        raise InputError(f"sources must be ({pts.shape[0]},), one per point, got {src.shape}")
+    if not np.issubdtype(src.dtype, np.integer):
+        raise InputError(f"sources must be integers indexing source_names, got dtype "
+                         f"{src.dtype}")
+    if source_names is None or isinstance(source_names, str) or len(source_names) == 0:
+        raise InputError("sources need source_names: a sequence of names, one per source "
+                         "index, e.g. ('network', 'shared', 'flat PCA')")
+    names = tuple(str(n) for n in source_names)
+    low, high = int(src.min()), int(src.max())
+    if low < 0 or high >= len(names):
+        raise InputError(f"sources must lie in [0, {len(names)}) to index source_names "
+                         f"{names}, got {low}..{high}")
+    return pts, nrm, src, names
+
+
+def cloud_picture(path: str | os.PathLike, points, normals, *, sources=None,
+                  source_names: Sequence[str] | None = None,
+                  max_points: int = CLOUD_MAX_POINTS, seed: int = 0) -> Path:
+    """A PNG of a cloud and its normals: two views shaded by the normals, and one coloured by
+    where each normal came from.
+
+    The first two panels look at the cloud from two opposite sides (orthographic, a little
+    from above, z up); each point is drawn in grey, as bright as its normal faces the light
+    (``|n . light|``: unoriented normals shade as oriented ones do), so smooth surfaces look
+    smooth and wrong normals show as speckle. With `sources`, a third panel shows the first
+    view coloured by source, with a legend that gives the share of all points of each
+    source present.
+    A cloud of more than `max_points` points is drawn as a reproducible random subset of
+    that many (from `seed`), so time and memory stay bounded on any cloud; the shares in the
+    legend count every point.
+
+    Args:
+      path: the PNG to write (parent folders created; written atomically: a temporary file,
+        then a rename, so no half-written picture is ever left).
+      points: (N, 3) real coordinates, any unit and offset.
+      normals: (N, 3) real normals (unit length or not: only their direction is used).
+      sources: (N,) integers indexing `source_names`: where each point's normal came from;
+        None (default) draws the two shaded views only.
+      source_names: the names of the sources, e.g. ``("network", "shared", "flat PCA")``;
+        required with `sources`.
+      max_points: at most this many points drawn (>= 1).
+      seed: the seed of the subset.
+
+    Returns:
+      The path written.
+
+    Raises:
+      InputError: shapes that do not match, non-finite or non-numeric values, sources
+        outside ``[0, len(source_names))``, or a file that cannot be written.
+    """
+    pts, nrm, src, names = _check_cloud_picture(points, normals, sources, source_names,
+                                                max_points, seed)
+    n = pts.shape[0]
+    keep = _subsample(n, int(max_points), int(seed))
+    drawn = pts[keep].astype(np.float64)
+    drawn -= drawn.mean(axis=0)      # a scan at a large offset keeps its precision
+    unit = nrm[keep].astype(np.float64)
+    unit /= np.maximum(np.linalg.norm(unit, axis=1, keepdims=True), 1e-30)
+    light = _LIGHT / np.linalg.norm(_LIGHT)
+    spacing = _spacing(drawn)
+    panels = [(_CAMERAS[0], None), (_CAMERAS[1], None)]
+    if src is not None:
+        palette = np.array([to_rgb(_SOURCE_COLOURS[i % 10]) for i in range(len(names))])
+        panels.append((_CAMERAS[0], palette[src[keep]]))
+    fig = Figure(figsize=(_PANEL_INCHES * len(panels), _PANEL_INCHES + 0.45))
+    axes = fig.subplots(1, len(panels))
+    for ax, ((azimuth, elevation, side), colour) in zip(axes, panels, strict=True):
+        frame = _camera(azimuth, elevation)
+        if colour is None:   # grey, as bright as the normal faces the light
+            shade = 0.1 + 0.78 * np.abs(unit @ (light @ frame))
+            colour = np.repeat(shade[:, None], 3, axis=1)
+            ax.set_title(f"shaded by the normals ({side})", fontsize=9)
+        else:
+            counts = sum(np.bincount(src[i:i + _CHECK_ROWS], minlength=len(names))
+                         for i in range(0, n, _CHECK_ROWS))   # bounded memory
+            handles = [Line2D([], [], marker="s", linestyle="", color=palette[i],
+                              label=f"{name} {100.0 * counts[i] / n:.0f}%")
+                       for i, name in enumerate(names) if counts[i]]   # those present
+            ax.legend(handles=handles, loc="lower right", fontsize=8, framealpha=0.8,
+                      handletextpad=0.2, borderpad=0.3)
+            ax.set_title("where the normals came from", fontsize=9)
+        ax.imshow(_render(drawn @ frame.T, colour, spacing=spacing), interpolation="nearest")
+        ax.set_axis_off()
+    shown = f"{n:,} points" + (f", a random {keep.size:,} drawn" if keep.size < n else "")
+    fig.suptitle(shown, fontsize=9)
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.86, wspace=0.03)
+    FigureCanvasAgg(fig)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=100)
+    atomic_write(path, buffer.getvalue(), make_parents=True)
+    return Path(path)

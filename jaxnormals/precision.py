@@ -30,8 +30,8 @@ def rounded_dot(x: jnp.ndarray, kernel: jnp.ndarray, dtype: Any) -> jnp.ndarray:
     """x (..., C) @ kernel (C, W) with both rounded to `dtype`, as a float32 (..., W).
 
     For bfloat16 this is also the fast product on the CPU: XLA's bf16 x bf16 -> bf16 dot
-    did 74-80 GFLOP per CPU-second on the network's (32000, 128) x (128, 256), bf16 x
-    bf16 -> f32 269-273 (AMX; `bench/xla_cpu_flags.py`, `bench/README.md`).
+    is much slower than bf16 x bf16 -> f32 on the network's shapes (the figures:
+    `bench/xla_cpu_flags.py`, `bench/README.md`, "Figures behind constants").
     """
     return jnp.dot(x.astype(dtype), kernel.astype(dtype), preferred_element_type=jnp.float32)
 

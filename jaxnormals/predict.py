@@ -1,187 +1,247 @@
 """Normals for whole clouds: the library entry point and the file command.
 
-    normals = estimate_normals(points)                       # shipped weights, unoriented
-    normals = estimate_normals(points, orient=True)          # + MST orientation
-    predict_file("scan.ply", "scan_normals.ply", model="runs/cpu")   # input + normals
-    predict_files(["a.laz", "scans/"], "out/")               # many files, one model load
+    normals = estimate_normals(points)                          # shipped weights, unoriented
+    normals = estimate_normals(points, orient="consistent")     # + MST orientation
+    normals, sources, names = estimate_normals(points, preset="exact", return_sources=True)
+    report = write_normals(["a.laz", "scans/"], "out/", PredictOptions(orient="sensor"))
 
-Models and prediction live in `jaxnormals.inference` (`predict_normals`, `resolve_model`,
-`export_model`, ... are re-exported here for existing callers); this module reads and writes
-the files and orients the result.
+Both take one `options.PredictOptions` (the neighbourhood, the preset, the orientation, the
+dtype, the batch size, the seed and the expert ``inference.*`` settings), under the names of
+the command's options. The prediction itself is `inference.cloud_normals`; this module
+orients the result, and reads and writes the files.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
+import warnings
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 
 from jaxnormals import distributed, io, orientation
-from jaxnormals.checks import check_patch_overrides
-from jaxnormals.errors import InputError
+from jaxnormals.errors import InputError, JaxNormalsError
 from jaxnormals.inference import (
-    BLOCK,
-    DEFAULT_BATCH_SIZE,
     DEFAULT_MODEL,
-    FALLBACK_NEIGHBOURS,
-    MIN_PATCH_POINTS,
     Model,
+    cloud_normals,
     default_model_path,
     export_model,
     load_default_model,
-    neighbourhood_summary,
     predict_normals,
     resolve_model,
 )
-from jaxnormals.orientation import check_orientation_args
+from jaxnormals.options import DEFAULT_BATCH_SIZE, Orient, Orientation, PredictOptions
 
 __all__ = [
-    "BLOCK",
     "DEFAULT_MODEL",
-    "FALLBACK_NEIGHBOURS",
-    "MIN_PATCH_POINTS",
-    "check_orientation_args",
-    "check_scales",
+    "FilesReport",
     "default_model_path",
     "estimate_normals",
     "export_model",
     "load_default_model",
-    "neighbourhood_summary",
     "orient_normals",
-    "predict_file",
-    "predict_files",
     "predict_normals",
     "resolve_model",
+    "write_normals",
 ]
 
 
-def check_scales(model: Model, scales: Sequence[float] | None) -> None:
-    """Raises InputError unless `scales` (if given) are the scales the model was trained with.
-
-    Args:
-      model: the model.
-      scales: patch radii as fractions of the bounding-box diagonal, or None (no check).
-    """
-    if scales is None:
-        return
-    want = tuple(float(s) for s in model.scales)
-    got = tuple(float(s) for s in scales)
-    if len(got) != len(want) or not np.allclose(got, want, rtol=1e-6, atol=0):
-        raise InputError(f"model {model.name!r} was trained with scales "
-                         f"{', '.join(map(str, want))}; got --scales "
-                         f"{', '.join(map(str, got))} (the scales are part of the model: "
-                         f"omit --scales, or pass --ckpt with a model trained at those scales)")
-
-
 def estimate_normals(points: np.ndarray, *, model: Model | str | os.PathLike | None = None,
-                     orient: bool = False, viewpoint: Sequence[float] | None = None,
-                     k: int = 10, batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
-                     radius: float | None = None, neighbours: int | None = None,
-                     progress: bool = False) -> np.ndarray:
-    """Normals of every point of a cloud (the library entry point).
+                     neighbourhood: Any = None, preset: Any = "balanced", orient: Any = None,
+                     dtype: str | None = None, batch_size: int = DEFAULT_BATCH_SIZE,
+                     seed: int = 0, settings: Sequence[str] = (), progress: bool = False,
+                     return_sources: bool = False):
+    """Normals of every point of a cloud (the library entry point; the command's choices).
 
     Args:
       points: (N, 3) float coordinates, N >= 3, not all on one line.
       model: a `Model`, a run-folder path, or ``"default"``/None for the shipped weights.
-      orient: make the signs consistent by MST propagation (`orientation.orient_mst`),
-        outward on closed surfaces.
-      viewpoint: (3,) position to orient toward instead (`orientation.orient_towards`).
-      k: neighbours of the orientation graph.
-      batch_size: patches per network call.
+      neighbourhood: "model" / None (the model's rule), "knn:K" or "radius:R" (the cloud's
+        units), or an `options.Neighbourhood`.
+      preset: "exact" (the network at every point), "balanced" (the model's settings) or
+        "fast" (the wide flat-PCA tier too).
+      orient: None / "none", "consistent" (MST propagation, outward on closed surfaces; True
+        also), or a point (x, y, z) to face. ("sensor" needs a file's sensors:
+        `write_normals`.)
+      dtype: the network's compute dtype ("model", "auto", "float32", "bfloat16"), or None
+        for the model's.
+      batch_size: patches per network call (does not change the result).
       seed: seed of the random patch subsets.
-      radius, neighbours: override the model's neighbourhood (see `predict_normals`).
+      settings: expert settings, ``inference.FIELD=VALUE`` (config.InferenceConfig).
       progress: show a progress bar.
+      return_sources: also return where each normal came from.
+    Warns:
+      UserWarning: the summary's warnings (a cloud too small or too sparse for the patches).
     Returns:
-      (N, 3) float32 unit normals; unoriented unless `orient` or `viewpoint` is given.
+      (N, 3) float32 unit normals, unoriented unless `orient` says otherwise; with
+      `return_sources`, (normals, (N,) int8 sources, the tuple of source names they index).
     Raises:
-      InputError: bad points or arguments. CheckpointError: no such model.
+      InputError: bad points or choices (checked before the model loads).
+      CheckpointError: no such model.
     """
-    check_orientation_args(viewpoint=viewpoint, k=k)
+    options = PredictOptions(neighbourhood=neighbourhood, preset=preset, orient=orient,
+                             dtype=dtype, batch_size=batch_size, seed=seed,
+                             settings=tuple(settings))
+    if options.orient.kind is Orient.SENSOR:
+        raise InputError("orient='sensor' needs the sensor positions a file records: use "
+                         "write_normals on the file, or orient=(x, y, z)")
     m = resolve_model(model)
-    normals = predict_normals(m, points, batch_size=batch_size, seed=seed, radius=radius,
-                              neighbours=neighbours, progress=progress)
-    return orient_normals(points, normals, orient=orient, viewpoint=viewpoint, k=k)
+    result = cloud_normals(m, points, options, progress=progress)
+    for warning in result.summary["warnings"]:
+        warnings.warn(warning, UserWarning, stacklevel=2)
+    normals = orient_normals(points, result.normals, options.orient,
+                             k=options.inference(m.config.inference).orient_neighbours)
+    if return_sources:
+        return normals, result.sources, result.source_names
+    return normals
 
 
-def orient_normals(points: np.ndarray, normals: np.ndarray, *, orient: bool = False,
-                   viewpoint: Sequence[float] | None = None, k: int = 10) -> np.ndarray:
-    """Applies the requested orientation: a viewpoint wins over MST; neither: unchanged.
+def orient_normals(points: np.ndarray, normals: np.ndarray, orient: Any = None, *,
+                   k: int = 10, sensors: np.ndarray | None = None,
+                   sensor_index: np.ndarray | None = None,
+                   name: str | os.PathLike | None = None) -> np.ndarray:
+    """Applies an orientation (`options.Orientation.parse` reads `orient`).
 
     Args:
       points: (N, 3) float coordinates.
       normals: (N, 3) float normals.
-      orient: MST propagation when True.
-      viewpoint: (3,) position to orient toward, or None.
-      k: neighbours of the MST graph.
+      orient: none, consistent, a point (x, y, z) or sensor.
+      k: neighbours of the MST graph (consistent).
+      sensors, sensor_index: the file's sensors (`io.Cloud.sensors`, `.sensor_index`), for
+        sensor.
+      name: the file, for messages.
     Returns:
       (N, 3) float32 normals.
+    Raises:
+      InputError: sensor orientation of a cloud whose file records no sensor.
     """
-    if viewpoint is not None:
-        return orientation.orient_towards(points, normals, np.asarray(viewpoint))
-    if orient:
+    orient = Orientation.parse(orient)
+    if orient.kind is Orient.TOWARDS:
+        return orientation.orient_towards(points, normals, np.asarray(orient.point))
+    if orient.kind is Orient.CONSISTENT:
         return orientation.orient_mst(points, normals, k=k)
+    if orient.kind is Orient.SENSOR:
+        if sensors is None:
+            raise _no_sensor(name)
+        try:
+            return orientation.orient_towards_sensors(points, normals, sensors, sensor_index)
+        except InputError as exc:
+            raise InputError(f"--orient sensor: {exc}", path=name) from None
     return np.asarray(normals, dtype=np.float32)
 
 
-def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, *,
-                  model: Model | str | os.PathLike | None = None,
-                  scales: Sequence[float] | None = None, columns: Sequence[str] | None = None,
-                  orient: bool = False, viewpoint: Sequence[float] | None = None, k: int = 10,
-                  batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
-                  chunk_size: int | None = 100_000, radius: float | None = None,
-                  neighbours: int | None = None, fast_variation: float | None = None,
-                  wide_variation: float | None = None, share_angle: float | None = None,
-                  dtype: str | None = None, progress: bool = False,
-                  report: Callable[[dict[str, Any]], None] | None = None
-                  ) -> list[dict[str, Any]]:
-    """Predicts the normals of many clouds with one model, each written as input + normals.
+def _no_sensor(name: str | os.PathLike | None) -> InputError:
+    return InputError("--orient sensor: the file records no sensor position (E57 scan poses, "
+                      "a PCD VIEWPOINT); use --orient X,Y,Z or consistent", path=name)
 
-    Every path and argument is checked first (`io.plan_outputs`: inputs exist and are
-    readable formats, outputs writable and never an input; then `k`, `viewpoint`,
-    `columns`, `radius`, `neighbours`, `fast_variation`, `wide_variation`, `share_angle`,
-    `dtype`), then the
-    model is loaded once (and `scales` checked), then each cloud is read, predicted and
-    written (atomically) in turn. An error stops at that cloud: the clouds before it are
-    written, nothing of it or after it.
+
+@dataclasses.dataclass
+class FilesReport:
+    """What `write_normals` did, in input order.
+
+    Attributes:
+      written: one summary dict per cloud written: input, output, points, model, scales,
+        seconds, points_per_second, picture (a path or None), neighbourhood (the
+        `inference.CloudNormals` summary: patches, sources_text, stages, warnings, ...).
+      skipped: (path, reason) of the files of a folder that are not point clouds.
+      failed: (path, reason) of the clouds that could not be read, predicted or written.
+    """
+
+    written: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    skipped: list[tuple[str, str]] = dataclasses.field(default_factory=list)
+    failed: list[tuple[str, str]] = dataclasses.field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed
+
+
+def _expand(inputs: Sequence[str | os.PathLike], report: FilesReport) -> tuple[list[Path], bool]:
+    """The files to predict (a folder: its files, sorted, those that are not point clouds by
+    extension skipped into `report`); and whether a folder was given."""
+    files: list[Path] = []
+    folder_given = False
+    for item in inputs:
+        path = Path(item)
+        if not path.is_dir():
+            files.append(path)  # checked by io.plan_outputs
+            continue
+        folder_given = True
+        found = sorted(p for p in path.iterdir() if p.is_file() and not p.name.startswith("."))
+        clouds = [p for p in found if p.suffix.lower() in io.CLOUD_EXTENSIONS]
+        report.skipped += [(str(p), f"not a point cloud file (extension "
+                                    f"'{p.suffix or '(none)'}')") for p in found
+                           if p.suffix.lower() not in io.CLOUD_EXTENSIONS]
+        if not clouds:
+            raise InputError(f"no point cloud file in this folder (looked for "
+                             f"{', '.join(io.CLOUD_EXTENSIONS)})", path=path)
+        files += clouds
+    return files, folder_given
+
+
+def _picture_path(picture: str | os.PathLike | bool | None, dst: Path,
+                  many: bool) -> Path | None:
+    """Where a cloud's picture goes: None (none); True: beside its output (``.png``); a
+    path: that file (one cloud), or that folder (several)."""
+    if picture is None or picture is False:
+        return None
+    if picture is True:
+        return dst.with_suffix(".png")
+    path = Path(picture)
+    return path / (dst.stem + ".png") if many or path.is_dir() else path
+
+
+def write_normals(inputs: Sequence[str | os.PathLike], output: str | os.PathLike,
+                  options: PredictOptions | None = None, *,
+                  model: Model | str | os.PathLike | None = None,
+                  columns: Sequence[str] | None = None,
+                  picture: str | os.PathLike | bool | None = None, progress: bool = False,
+                  report: Callable[[str, dict[str, Any] | str], None] | None = None
+                  ) -> FilesReport:
+    """The file command: predicts the normals of many clouds with one model and writes each
+    as input + normals (`io.save_cloud`: every field kept; atomic, so a failure leaves no
+    file).
+
+    Every path and choice is checked first (`io.plan_outputs`: inputs exist and are
+    readable formats, outputs writable and never an input), then the model is loaded once,
+    then each cloud is read, predicted, oriented and written in turn. The files of a folder
+    that are not point clouds by extension are skipped; a cloud that fails (unreadable,
+    invalid, unwritable) is reported and the others go on.
 
     Several processes (`distributed.initialize` first; every process calls this with the
     same arguments): with at least as many clouds as processes, the clouds are shared out
     (`distributed.assign_files`, by size) and each process predicts and writes its own;
-    otherwise each cloud is split over every process (`predict_normals` with
-    ``across_processes``) and process 0 writes it. Either way the files are those of one
-    process, the progress bar and `report` are process 0's (`report` sees the other
-    processes' clouds after they are all done), and every process returns every summary.
-    An error on one process is raised on every process once the others have finished
-    (their clouds are written).
+    otherwise each cloud is split over every process and process 0 writes it. `report` is
+    process 0's and the returned report is every process's.
 
     Args:
       inputs: cloud files, or folders of them.
       output: the output file (one input) or folder; see `io.plan_outputs`.
+      options: the prediction's choices (None: the defaults).
       model: a `Model`, a run-folder path, ``"default"`` or None for the shipped weights.
-      scales: the patch scales expected, or None; must equal the model's.
       columns: the name of every column of text/``.npy`` inputs (see `io.read_cloud`).
-      orient, viewpoint, k: see `orient_normals`.
-      batch_size, seed, chunk_size, radius, neighbours, fast_variation, wide_variation,
-        share_angle, dtype, progress: see `predict_normals`.
-      report: called with each cloud's summary as soon as it is written.
+      picture: also draw each result (`plots.cloud_picture`): True beside the output, or a
+        file (one cloud) or folder.
+      progress: show a progress bar.
+      report: called as each cloud is done: ``report("written", summary)``,
+        ``report("skipped", (path, reason))`` or ``report("failed", (path, reason))``.
     Returns:
-      one summary dict per cloud: input, output, points, model, scales, neighbours (a knn
-      model's trained counts, else []), seconds, points_per_second, neighbourhood
-      (`neighbourhood_summary`: the rule, radii and patch sizes used, warnings, and the
-      fast path's fast_share, fast_tiers, fast_shares, and the shared tier's shared_share).
+      a `FilesReport`.
     Raises:
-      InputError: a bad path or argument, unreadable/invalid input, mismatched scales.
-      CheckpointError: no such model.
+      InputError: a bad path or choice (before any work). CheckpointError: no such model.
     """
-    jobs = io.plan_outputs(inputs, output)
-    check_orientation_args(viewpoint=viewpoint, k=k)
-    check_patch_overrides(radius=radius, neighbours=neighbours, fast_variation=fast_variation,
-                          wide_variation=wide_variation, share_angle=share_angle, dtype=dtype)
+    options = PredictOptions() if options is None else options
+    result = FilesReport()
+    files, folder_given = _expand(inputs, result)
+    target = os.path.join(os.fspath(output), "") if folder_given else output
+    jobs = io.plan_outputs(files, target)
     if columns is not None:
         columns = io.check_column_names(columns, source="--columns")
         other = next((src for src, _ in jobs
@@ -189,134 +249,99 @@ def predict_files(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
         if other is not None:
             raise InputError(f"--columns names the columns of text and .npy files, not of "
                              f"{other.suffix} files", path=other)
+    main = distributed.is_main()
+    if report is not None and main:
+        for skipped in result.skipped:
+            report("skipped", skipped)
     m = resolve_model(model)
-    check_scales(m, scales)
+    settings = options.inference(m.config.inference)
     here, processes = jax.process_index(), jax.process_count()
     split_files = processes > 1 and len(jobs) >= processes
     owners = (distributed.assign_files([os.path.getsize(src) for src, _ in jobs])
               if split_files else [here] * len(jobs))
-    main = distributed.is_main()
-    summaries: list[dict[str, Any] | None] = [None] * len(jobs)
-    failure: Exception | None = None
+    across = processes > 1 and not split_files
+    outcomes: list[dict[str, Any] | str | None] = [None] * len(jobs)
     for j, (src, dst) in enumerate(jobs):
         if owners[j] != here:
             continue
         try:
-            summaries[j] = _predict_one(
-                m, src, dst, columns=columns, orient=orient, viewpoint=viewpoint, k=k,
-                batch_size=batch_size, seed=seed, chunk_size=chunk_size, radius=radius,
-                neighbours=neighbours, fast_variation=fast_variation,
-                wide_variation=wide_variation, share_angle=share_angle, dtype=dtype,
-                progress=progress and main,
-                across_processes=processes > 1 and not split_files,
-                write=main or split_files)
-        except Exception as e:  # noqa: BLE001 - raised below, once every process knows
-            if processes == 1:
-                raise
-            failure = e
-        if processes > 1 and not split_files and distributed.agree_max([failure is not None])[0]:
-            if failure is not None:
-                raise failure
-            raise InputError(f"another process failed on {src} (process 0 writes it: see "
-                             f"its error)")
-        if failure is not None:
-            break
-        if report is not None and main:
-            report(summaries[j])
+            outcomes[j] = _one_cloud(m, src, dst, options, settings, columns=columns,
+                                     picture=_picture_path(picture, dst, len(jobs) > 1),
+                                     progress=progress and main, across_processes=across,
+                                     write=main or split_files)
+        except (JaxNormalsError, OSError) as exc:
+            outcomes[j] = str(exc) if isinstance(exc, JaxNormalsError) else f"{src}: {exc}"
+        if across and distributed.agree_max([isinstance(outcomes[j], str)])[0] and \
+                not isinstance(outcomes[j], str):
+            outcomes[j] = f"{src}: another process failed on it (process 0 reports why)"
+        if report is not None and main and not split_files:
+            _report(report, src, outcomes[j])
     if split_files:
-        summaries = _share_summaries(summaries, failure, owners)
+        outcomes = _share_outcomes(outcomes)
         if report is not None and main:
-            for j, summary in enumerate(summaries):
-                if owners[j] != 0:
-                    report(summary)
-    return summaries
+            for (src, _), outcome in zip(jobs, outcomes, strict=True):
+                _report(report, src, outcome)
+    for (src, _), outcome in zip(jobs, outcomes, strict=True):
+        if isinstance(outcome, str):
+            result.failed.append((str(src), outcome))
+        else:
+            result.written.append(outcome)
+    return result
 
 
-def _predict_one(m: Model, src, dst, *, columns, orient, viewpoint, k, batch_size, seed,
-                 chunk_size, radius, neighbours, fast_variation, wide_variation, share_angle,
-                 dtype, progress, across_processes, write) -> dict[str, Any]:
+def _report(report: Callable, src: Path, outcome: dict[str, Any] | str) -> None:
+    if isinstance(outcome, str):
+        report("failed", (str(src), outcome))
+    else:
+        report("written", outcome)
+
+
+def _one_cloud(m: Model, src: Path, dst: Path, options: PredictOptions, settings, *,
+               columns, picture: Path | None, progress: bool, across_processes: bool,
+               write: bool) -> dict[str, Any]:
     """Reads, predicts, orients and (when `write`) writes one cloud; returns its summary."""
-    cloud = io.read_cloud(src, columns=columns)
+    # The file's normals are about to be replaced: NaN, zero or missing ones are no error.
+    cloud = io.read_cloud(src, columns=columns, normals="replace")
+    sensors = cloud.sensors
+    if options.orient.kind is Orient.SENSOR and sensors is None:
+        raise _no_sensor(src)  # before the prediction
     start = time.perf_counter()
-    used: dict[str, Any] = {}
-    normals = predict_normals(m, cloud.points, batch_size=batch_size, seed=seed,
-                              chunk_size=chunk_size, radius=radius, neighbours=neighbours,
-                              fast_variation=fast_variation,
-                              wide_variation=wide_variation, share_angle=share_angle,
-                              dtype=dtype, progress=progress, name=src,
-                              summary=used, across_processes=across_processes)
+    result = cloud_normals(m, cloud.points, options, progress=progress, name=src,
+                           across_processes=across_processes)
+    normals = result.normals
     if write:  # a process that does not write skips the orientation too
-        normals = orient_normals(cloud.points, normals, orient=orient, viewpoint=viewpoint,
-                                 k=k)
+        normals = orient_normals(cloud.points, normals, options.orient,
+                                 k=settings.orient_neighbours, sensors=sensors,
+                                 sensor_index=cloud.sensor_index, name=src)
     seconds = time.perf_counter() - start
+    drawn = None
     if write:
         io.save_cloud(dst, io.with_normals(cloud, normals), make_parents=True)
+        if picture is not None:
+            from jaxnormals import plots  # imports matplotlib: only when asked
+
+            drawn = str(plots.cloud_picture(picture, cloud.points, normals,
+                                            sources=result.sources,
+                                            source_names=result.source_names))
     n = cloud.points.shape[0]
     mc = m.config.model
     return {"input": str(src), "output": str(dst), "points": n, "model": m.name,
-            "scales": m.scales, "seconds": seconds,
+            "scales": list(m.scales), "seconds": seconds,
             "neighbours": list(mc.neighbours) if mc.neighbourhood == "knn" else [],
             "points_per_second": n / seconds if seconds > 0 else float("inf"),
-            "neighbourhood": used}
+            "picture": drawn, "neighbourhood": result.summary}
 
 
-def _share_summaries(summaries: list[dict[str, Any] | None], failure: Exception | None,
-                     owners: list[int]) -> list[dict[str, Any]]:
-    """Every process's summaries (and failures) on every process, in job order; raises this
-    process's failure, or an InputError naming another process's first failure."""
-    mine = {"summaries": {j: s for j, s in enumerate(summaries) if s is not None},
-            "error": None if failure is None else f"{type(failure).__name__}: {failure}"}
+def _share_outcomes(outcomes: list[dict[str, Any] | str | None]
+                    ) -> list[dict[str, Any] | str]:
+    """Every process's outcomes (summaries or failure messages) on every process, in job
+    order."""
+    mine = {j: o for j, o in enumerate(outcomes) if o is not None}
     raw = np.frombuffer(json.dumps(mine).encode(), np.uint8)
     parts = distributed.gather_rows(np.array([raw.size], np.int64))
     every = distributed.gather_rows(raw)
-    shared: dict[int, dict[str, Any]] = {}
-    errors = []
+    shared: dict[int, dict[str, Any] | str] = {}
     for p, stop in enumerate(np.cumsum(parts)):
         piece = json.loads(every[stop - parts[p]:stop].tobytes())
-        shared.update({int(j): s for j, s in piece["summaries"].items()})
-        if piece["error"] is not None:
-            errors.append(f"process {p}: {piece['error']}")
-    if failure is not None:
-        raise failure
-    if errors:
-        raise InputError("; ".join(errors))
-    return [shared[j] for j in range(len(owners))]
-
-
-def predict_file(input_path: str | os.PathLike, output_path: str | os.PathLike, *,
-                 model: Model | str | os.PathLike | None = None,
-                 scales: Sequence[float] | None = None, columns: Sequence[str] | None = None,
-                 orient: bool = False, viewpoint: Sequence[float] | None = None, k: int = 10,
-                 batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0,
-                 chunk_size: int | None = 100_000, radius: float | None = None,
-                 neighbours: int | None = None, fast_variation: float | None = None,
-                 wide_variation: float | None = None, share_angle: float | None = None,
-                 dtype: str | None = None, progress: bool = False) -> dict[str, Any]:
-    """Reads a cloud, predicts its normals and writes the cloud with them.
-
-    The output is the input plus normals (`io.save_cloud`): every PLY property, element
-    and comment, every text column, every LAS dimension, in the input's precision; the
-    format follows the output's extension. Normals already in the input are replaced.
-    The output is written atomically at the end: an error or an interrupt leaves neither
-    an output nor a temporary file. The output is never the input.
-
-    Args:
-      input_path: the cloud to read.
-      output_path: the file to write, or an existing folder (the input's name there).
-      model, scales, columns, orient, viewpoint, k, batch_size, seed, chunk_size, radius,
-        neighbours, fast_variation, wide_variation, share_angle, dtype, progress: see
-        `predict_files`.
-    Returns:
-      a summary dict: input, output, points, model, scales, seconds, points_per_second,
-      neighbourhood (`neighbourhood_summary`: the rule, radii and patch sizes used,
-      warnings).
-    Raises:
-      InputError: unreadable/invalid input, unwritable output, mismatched scales.
-      CheckpointError: no such model.
-    """
-    return predict_files([input_path], output_path, model=model, scales=scales,
-                         columns=columns, orient=orient, viewpoint=viewpoint, k=k,
-                         batch_size=batch_size, seed=seed, chunk_size=chunk_size,
-                         radius=radius, neighbours=neighbours, fast_variation=fast_variation,
-                         wide_variation=wide_variation, share_angle=share_angle, dtype=dtype,
-                         progress=progress)[0]
+        shared.update({int(j): o for j, o in piece.items()})
+    return [shared[j] for j in range(len(outcomes))]

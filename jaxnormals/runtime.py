@@ -3,12 +3,11 @@ its large blocks on transparent huge pages.
 
 With glibc's default malloc settings, each call of the compiled network frees its
 activation buffers back to the kernel (large blocks are mmap'ed and unmapped; the heap top
-is trimmed), and the next call faults every page in again, zero-filled by the kernel: on
-the shipped model 48,107 page faults per 64-patch batch, and in a 50k-point
-`jaxnormals predict` 36% of the CPU time in the kernel (18.7 million faults); with these
-settings 1.8% (0.25 million): `bench/predict_profile.py`, `bench/README.md`.
-`tune_malloc` raises the three thresholds that govern this, so freed blocks stay in the
-process and are reused; the peak memory is unchanged (what is kept was in use).
+is trimmed), and the next call faults every page in again, zero-filled by the kernel: a
+large share of a prediction's CPU time goes to the kernel (measured by
+`bench/predict_profile.py`; figures in `bench/README.md`). `tune_malloc` raises the three
+thresholds that govern this, so freed blocks stay in the process and are reused; the peak
+memory is unchanged (what is kept was in use).
 
 The command line (`jaxnormals.cli.main`) calls it at start; a library user can call it
 too, or set glibc's own ``MALLOC_MMAP_THRESHOLD_``/``MALLOC_TRIM_THRESHOLD_``/
@@ -16,11 +15,11 @@ too, or set glibc's own ``MALLOC_MMAP_THRESHOLD_``/``MALLOC_TRIM_THRESHOLD_``/
 glibc's defaults.
 
 Blocks above 32 MiB (glibc's largest mmap threshold) are mapped afresh whatever the
-thresholds: a paper-width train step's activations fault in 172,000 pages per step, a third
-of its CPU time in the kernel. glibc's ``glibc.malloc.hugetlb=1`` tunable maps them on
-transparent huge pages (2 MiB: 857 faults per step, bench/README.md), but glibc reads it
-only when a process starts, so `restart_with_huge_pages` re-executes the command with it
-set; the entry points (`jaxnormals`, train.py, evaluate.py) call it first.
+thresholds, in 4 KiB pages: a paper-width train step's activations are such blocks.
+glibc's ``glibc.malloc.hugetlb=1`` tunable maps them on transparent huge pages (2 MiB), but
+glibc reads it only when a process starts, so `restart_with_huge_pages` re-executes the
+command with it set; the entry points (`jaxnormals`, train.py, evaluate.py) call it first.
+If the re-execution fails, the command goes on without huge pages.
 """
 
 from __future__ import annotations
@@ -102,16 +101,29 @@ def huge_pages_wanted(environ: dict[str, str] | None = None, *,
         return False
 
 
-def restart_with_huge_pages(*, execv: Callable[[str, list[str]], None] = os.execv) -> None:
+def restart_with_huge_pages(*, execv: Callable[[str, list[str]], None] | None = None) -> None:
     """Re-executes the running command (``sys.orig_argv``) with HUGE_PAGES_TUNABLE added to
     ``GLIBC_TUNABLES`` when `huge_pages_wanted`; otherwise returns at once. Call it first in
     a command's entry point, never from a function a library user calls (it replaces the
-    process). `execv` is for tests."""
+    process). `execv` is for tests (None: ``os.execv``, looked up at the call).
+
+    The restart never stops the command: when `execv` fails (an ``OSError``, e.g. a
+    ``PermissionError`` where the interpreter is not executable by this user), the
+    environment is put back as it was, one line says so on stderr, and the command goes on
+    in this process with glibc's default pages."""
     if not huge_pages_wanted():
         return
-    tunables = os.environ.get("GLIBC_TUNABLES", "")
-    os.environ["GLIBC_TUNABLES"] = f"{tunables}:{HUGE_PAGES_TUNABLE}" if tunables \
+    before = os.environ.get("GLIBC_TUNABLES")
+    os.environ["GLIBC_TUNABLES"] = f"{before}:{HUGE_PAGES_TUNABLE}" if before \
         else HUGE_PAGES_TUNABLE
     sys.stdout.flush()
     sys.stderr.flush()
-    execv(sys.executable, list(sys.orig_argv))
+    try:
+        (os.execv if execv is None else execv)(sys.executable, list(sys.orig_argv))
+    except OSError as err:
+        if before is None:
+            os.environ.pop("GLIBC_TUNABLES", None)
+        else:
+            os.environ["GLIBC_TUNABLES"] = before
+        print(f"jaxnormals: going on without huge pages (could not restart "
+              f"{sys.executable}: {err.strerror or err})", file=sys.stderr)

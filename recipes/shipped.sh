@@ -81,9 +81,10 @@ train knn2 --init-from $RUNS/knn1 --set model.neighbourhood=knn --set model.neig
 #    everywhere. `bench/tune_fast_path.py` alone (500 `.pidx` points per cloud, the mean only)
 #    chose 0.016, which cost 1.4-1.7% on the held-back splits. The wide tier ships off
 #    (inference.wide_variation = 0: with 512 points at 0.016 it cost 2.26% on the held-back
-#    100k clouds, docs/NEIGHBOURHOODS.md); `--wide-variation 0.016` turns it on for noisy
-#    dense scans. Prediction computes in bfloat16 where the hardware's bf16 matmuls are fast
-#    (inference.dtype auto: a GPU, a CPU with AMX or AVX512-BF16), float32 elsewhere.
+#    100k clouds, docs/NEIGHBOURHOODS.md); `jaxnormals predict --preset fast` turns it on
+#    (at 0.016) for noisy dense scans. Prediction computes in bfloat16 where the hardware's
+#    bf16 matmuls are fast (inference.dtype auto: a GPU, a CPU with AMX or AVX512-BF16),
+#    float32 elsewhere.
 jaxnormals export $RUNS/knn2 -o "$SHIPPED" --set inference.fast_variation=0.004 \
     --set inference.dtype=auto --set inference.share_angle=16
 echo "shipped: $SHIPPED"

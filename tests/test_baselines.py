@@ -10,6 +10,8 @@ from scipy.spatial.transform import Rotation
 from jaxnormals.baselines import DEFAULT_K_SWEEP, jet_normals, pca_normals
 from jaxnormals.errors import InputError
 
+from .conftest import unit_sphere
+
 
 def _angles_deg(a, b):
     a = np.asarray(a, dtype=np.float64)
@@ -19,8 +21,7 @@ def _angles_deg(a, b):
 
 
 def _unit_sphere(n, seed):
-    p = np.random.default_rng(seed).normal(size=(n, 3))
-    return p / np.linalg.norm(p, axis=1, keepdims=True)
+    return unit_sphere(n, seed, dtype=np.float64)
 
 
 def _paraboloid(n, a, b, seed):

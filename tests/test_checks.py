@@ -33,7 +33,7 @@ def test_a_bad_cloud_gets_the_same_message_everywhere():
 
 def test_checked_clouds_are_c_ordered():
     # A Fortran-ordered cloud (pandas' to_numpy, column selection) made every np.take of
-    # the sampler copy the whole cloud first: 16x slower sampling on 10M points.
+    # the sampler copy the whole cloud first: much slower sampling on large clouds.
     pts = np.asfortranarray(np.random.default_rng(0).normal(size=(50, 3)))
     nrm = np.asfortranarray(np.tile([0, 0, 1.0], (50, 1)))
     checked, checked_normals = check_cloud(pts, nrm)
@@ -84,19 +84,17 @@ def test_patch_overrides_and_orientation_arguments_have_one_rule_each():
     from jaxnormals.orientation import check_orientation_args
 
     check_patch_overrides()
-    check_patch_overrides(radius=0.5, neighbours=np.int64(3), fast_variation=1 / 3)
+    check_patch_overrides(radius=0.5, neighbours=np.int64(3))
     for kwargs, match in [({"radius": 0.0}, "radius must be a finite number > 0"),
                           ({"radius": float("inf")}, "radius must be a finite number > 0"),
-                          ({"neighbours": 2}, "neighbours must be an integer >= 3"),
-                          ({"fast_variation": 0.5}, r"fast_variation must be in \[0, 1/3\]")]:
+                          ({"neighbours": 2}, "neighbours must be an integer >= 3")]:
         with pytest.raises(InputError, match=match):
             check_patch_overrides(**kwargs)
-        # The sampler and the library refuse the same values with the same message.
-        if "fast_variation" not in kwargs:
-            from tests.conftest import unit_sphere
+        # The sampler refuses the same values with the same message.
+        from tests.conftest import unit_sphere
 
-            with pytest.raises(InputError, match=match):
-                PatchSampler.for_model(_tiny_config(), unit_sphere(50), **kwargs)
+        with pytest.raises(InputError, match=match):
+            PatchSampler.for_model(_tiny_config(), unit_sphere(50), **kwargs)
     np.testing.assert_array_equal(check_orientation_args(viewpoint=(0, 0, 1)), [0, 0, 1])
     for kwargs in ({"k": 0}, {"k": 2.5}, {"viewpoint": (1, 2)}):
         with pytest.raises(InputError, match="k must be a positive integer|viewpoint must be"):

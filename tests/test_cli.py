@@ -44,7 +44,7 @@ def _write_input(path: Path, points: np.ndarray) -> None:
 
 
 def _run(*argv):
-    return cli.main(["predict", *map(str, argv), "--no-progress", "-q"])
+    return cli.main(["predict", *map(str, argv), "-q"])
 
 
 @pytest.mark.parametrize("name", ["c_ascii.ply", "c_bin.ply", "c.xyz", "c.pts", "c.txt",
@@ -71,10 +71,11 @@ def test_round_trip_of_every_format(tmp_path, model_dir, cloud, name):
 def test_orientation_flags(tmp_path, model_dir, cloud):
     src = tmp_path / "c.npy"
     np.save(src, cloud)
-    assert _run(src, "-o", tmp_path / "v.npy", "--ckpt", model_dir, "--viewpoint", "0,0,0") == 0
+    assert _run(src, "-o", tmp_path / "v.npy", "--ckpt", model_dir, "--orient", "0,0,0") == 0
     n = np.load(tmp_path / "v.npy")[:, 3:]
     assert (np.sum(n * -cloud, axis=1) >= 0).all()
-    assert _run(src, "-o", tmp_path / "m.npy", "--ckpt", model_dir, "--orient", "--k", "8") == 0
+    assert _run(src, "-o", tmp_path / "m.npy", "--ckpt", model_dir, "--orient", "consistent",
+                "--set", "inference.orient_neighbours=8") == 0
     raw = predict.predict_normals(predict.resolve_model(model_dir), cloud)
     from jaxnormals.orientation import orient_mst
 
@@ -113,7 +114,16 @@ def _ply_without_xyz(path: Path) -> None:
     (lambda d: None, ["c.xyz", "-o", "o.xyz", "--columns", "x,y,q"], r"name no z column"),
     (lambda d: _ply_without_xyz(d / "a.ply"), ["a.ply", "-o", "o.ply", "--columns", "x,y,z"],
      r"--columns names the columns of text and \.npy files"),
-    (lambda d: None, ["c.xyz", "-o", "o.xyz", "--scales", "0.02"], r"trained with scales"),
+    (lambda d: None, ["c.xyz", "-o", "o.xyz", "--set", "inference.nope=1"],
+     r"unknown config field 'nope'"),
+    (lambda d: None, ["c.xyz", "-o", "o.xyz", "--set", "model.scales=0.1"],
+     r"expected inference\.FIELD=VALUE"),
+    (lambda d: None, ["c.xyz", "-o", "o.xyz", "--set", "inference.share_angle=95"],
+     r"share_angle must be in \[0, 90\)"),
+    (lambda d: None, ["c.xyz", "-o", "o.xyz", "--orient", "sensor"],
+     r"c\.xyz: --orient sensor: the file records no sensor position"),
+    (lambda d: None, ["c.xyz", "-o", "o.xyz", "--neighbourhood", "knn:601"],
+     r"knn:601: the cloud has only 600 points"),
     (lambda d: None, ["c.xyz", "-o", "o.xyz", "--ckpt", "no_run"], r"no_run does not exist"),
 ])
 def test_errors_are_clean_and_write_nothing(tmp_path, model_dir, cloud, capsys, monkeypatch,
@@ -144,7 +154,7 @@ def test_interrupt_during_prediction_leaves_nothing(tmp_path, model_dir, cloud, 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(predict, "predict_normals", interrupted)
+    monkeypatch.setattr(predict, "cloud_normals", interrupted)
     assert _run(tmp_path / "c.xyz", "-o", tmp_path / "o.xyz", "--ckpt", model_dir) == 130
     assert _entries(tmp_path) == {"c.xyz"}
 
@@ -168,7 +178,7 @@ def test_interrupt_during_writing_leaves_no_temporary_file(tmp_path, model_dir, 
 def test_python_dash_m_entry_point(tmp_path, model_dir, cloud):
     np.savetxt(tmp_path / "c.txt", cloud)
     done = subprocess.run([sys.executable, "-m", "jaxnormals", "predict", str(tmp_path / "c.txt"),
-                           "-o", str(tmp_path / "o.txt"), "--ckpt", model_dir, "--no-progress"],
+                           "-o", str(tmp_path / "o.txt"), "--ckpt", model_dir],
                           capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert done.returncode == 0, done.stderr
     assert "600 points" in done.stdout and "points/s" in done.stdout
@@ -321,29 +331,36 @@ def test_ckpt_default_names_the_shipped_weights(tmp_path, model_dir, cloud, monk
 
     monkeypatch.setattr(models, "default_model_path", lambda: Path(model_dir))
     np.savetxt(tmp_path / "c.xyz", cloud)
-    assert _run(tmp_path / "c.xyz", "-o", tmp_path / "o.xyz", "--ckpt", "default",
-                "--scales", "0.05") == 0
+    assert _run(tmp_path / "c.xyz", "-o", tmp_path / "o.xyz", "--ckpt", "default") == 0
     want = predict.predict_normals(predict.resolve_model(model_dir),
                                    io.read_cloud(tmp_path / "c.xyz").points)
     np.testing.assert_allclose(io.read_cloud(tmp_path / "o.xyz").normals, want, atol=1e-6)
 
 
-def test_lists_are_comma_separated(capsys):
-    args = cli.build_parser().parse_args(["predict", "a.ply", "b.ply", "-o", "out", "--scales",
-                                          "0.03, 0.04", "--viewpoint", "0,0,10"])
-    assert args.scales == (0.03, 0.04) and args.viewpoint == (0.0, 0.0, 10.0)
-    assert args.inputs == ["a.ply", "b.ply"]
-    for bad in ("0.03,,0.04", "0.03,-1", "x"):
+def test_lists_and_choices_are_parsed_once(capsys):
+    from jaxnormals.options import Neighbourhood, Orient, Rule
+
+    args = cli.build_parser().parse_args(["predict", "a.ply", "b.ply", "-o", "out", "--columns",
+                                          "x, y,z", "--orient", "0,0,10", "--neighbourhood",
+                                          "knn:40", "--distributed", "h:1,2,1"])
+    assert args.columns == ("x", "y", "z") and args.orient.point == (0.0, 0.0, 10.0)
+    assert args.orient.kind is Orient.TOWARDS and args.inputs == ["a.ply", "b.ply"]
+    assert args.neighbourhood == Neighbourhood(Rule.KNN, 40)
+    assert args.distributed == ("h:1", 2, 1)
+    for bad in (["--neighbourhood", "knn:2"], ["--neighbourhood", "ball:3"],
+                ["--orient", "up"], ["--orient", "1,2"], ["--distributed", "h:1,2,2"],
+                ["--columns", "x,,y"]):
         with pytest.raises(SystemExit):
-            cli.build_parser().parse_args(["predict", "a.ply", "-o", "o.ply", "--scales", bad])
-    assert "--scales" in capsys.readouterr().err
+            cli.build_parser().parse_args(["predict", "a.ply", "-o", "o.ply", *bad])
+        assert bad[0] in capsys.readouterr().err
 
 
-def test_version(capsys):
+@pytest.mark.parametrize("argv", [["--version"], ["predict", "--version"]])
+def test_version(capsys, argv):
     from importlib import metadata
 
     with pytest.raises(SystemExit) as info:
-        cli.main(["--version"])
+        cli.main(argv)
     assert info.value.code == 0
     assert capsys.readouterr().out.strip() == f"jaxnormals {metadata.version('jaxnormals')}"
 
@@ -361,10 +378,13 @@ def test_many_files_and_a_folder_load_the_model_once(tmp_path, model_dir, cloud,
     real = models.load_model
     monkeypatch.setattr(models, "load_model", lambda *a, **k: loads.append(a) or real(*a, **k))
     code = cli.main(["predict", str(tmp_path / "c.ply"), str(tmp_path / "folder"), "-o",
-                     str(tmp_path / "out"), "--ckpt", model_dir, "--no-progress"])
+                     str(tmp_path / "out"), "--ckpt", model_dir])
     assert code == 0 and len(loads) == 1
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.xyz", "b.npy", "c.ply"]
-    printed = [line for line in capsys.readouterr().out.splitlines() if "points, model" in line]
+    out = capsys.readouterr().out
+    assert f"skipped: {tmp_path / 'folder' / 'notes.md'}: not a point cloud file" in out
+    assert "3 written, 1 skipped, 0 failed" in out
+    printed = [line for line in out.splitlines() if "points, model" in line]
     assert [line.split(":")[0] for line in printed] == [
         str(tmp_path / "out" / n) for n in ("c.ply", "a.xyz", "b.npy")]
     model = predict.resolve_model(model_dir)
@@ -377,7 +397,7 @@ def test_every_path_is_checked_before_the_model_loads(tmp_path, cloud, monkeypat
     np.savetxt(tmp_path / "a.xyz", cloud)
     monkeypatch.setattr(predict, "resolve_model", lambda m: pytest.fail("model loaded"))
     code = cli.main(["predict", str(tmp_path / "a.xyz"), str(tmp_path / "gone.ply"), "-o",
-                     str(tmp_path / "out"), "--no-progress"])
+                     str(tmp_path / "out"), "-q"])
     assert code == 2 and "gone.ply: file not found" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
@@ -405,4 +425,163 @@ def test_missing_las_extra_is_reported_before_the_model_loads(tmp_path, monkeypa
     (tmp_path / "a.laz").write_bytes(b"LASF")
     monkeypatch.setattr(predict, "resolve_model", lambda m: pytest.fail("model loaded"))
     assert _run(tmp_path / "a.laz", "-o", tmp_path / "a.ply") == 2
-    assert "pip install 'jaxnormals[las]'" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "pip install 'laspy[lazrs]' pye57" in err and "pip install -e '.[las]'" in err
+
+
+# --- One surface: the options of the command are those of the library. ---------------------
+
+# Options of the command that are about files or processes, and keywords of the library
+# that are about arrays; every other choice has the same name in both.
+FILE_ONLY = {"inputs", "output", "columns", "picture", "quiet", "distributed", "help",
+             "version"}
+LIBRARY_ONLY = {"points", "progress", "return_sources"}
+
+
+def test_predict_help_fits_one_screen_with_at_most_12_options():
+    parser = cli.build_parser()
+    predict_parser = parser._subparsers._group_actions[0].choices["predict"]
+    options = [a for a in predict_parser._actions
+               if a.option_strings and not {"-h", "--version", "-o"} & set(a.option_strings)]
+    assert len(options) <= 12, [a.option_strings for a in options]
+    text = predict_parser.format_help()
+    assert len(text.splitlines()) <= 50, text
+
+
+def test_the_command_and_estimate_normals_take_the_same_choices():
+    import inspect
+
+    predict_parser = cli.build_parser()._subparsers._group_actions[0].choices["predict"]
+    command = {a.dest for a in predict_parser._actions} - FILE_ONLY
+    library = set(inspect.signature(predict.estimate_normals).parameters) - LIBRARY_ONLY
+    assert command == library
+    from jaxnormals.options import PredictOptions
+
+    fields = {f for f in PredictOptions.__dataclass_fields__}
+    assert fields == library - {"model"}
+
+
+def test_a_folder_keeps_going_past_a_bad_file(tmp_path, model_dir, cloud, capsys):
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    np.savetxt(folder / "a.xyz", cloud)
+    (folder / "b_notes.txt").write_text("these are notes, not numbers\n")
+    np.savetxt(folder / "c.xyz", cloud[::2])
+    (folder / "readme.md").write_text("hello")
+    code = cli.main(["predict", str(folder), "-o", str(tmp_path / "out"), "--ckpt", model_dir,
+                     "-q"])
+    assert code == 2
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.xyz", "c.xyz"]
+    err = capsys.readouterr().err
+    assert f"error: {folder / 'b_notes.txt'}" in err and "Traceback" not in err
+    assert "2 written, 1 skipped, 1 failed" in err
+    model = predict.resolve_model(model_dir)
+    np.testing.assert_allclose(io.read_cloud(tmp_path / "out" / "c.xyz").normals,
+                               predict.predict_normals(model, io.read_cloud(folder / "c.xyz")
+                                                       .points), atol=1e-6)
+
+
+def test_the_summary_says_where_normals_came_from(tmp_path, cloud, capsys, tiny_knn):
+    path = predict.export_model(tiny_knn, tmp_path / "knn")
+    np.savetxt(tmp_path / "c.xyz", cloud)
+    assert cli.main(["predict", str(tmp_path / "c.xyz"), "-o", str(tmp_path / "o.xyz"),
+                     "--ckpt", str(path), "--neighbourhood", "knn:40",
+                     "--set", "inference.share_angle=10"]) == 0
+    line = next(line for line in capsys.readouterr().out.splitlines() if "normals from" in line)
+    assert "normals from network" in line and "shared" in line and "40 nearest points" in line
+    assert "the neighbourhood override does not reach shared" in line
+
+
+def _wall_scans(path: Path, pye57) -> tuple[np.ndarray, np.ndarray]:
+    """An E57 with two scans of the flat wall z = 0: the half x < 0 seen from above, the
+    half x > 0 from below (the second pose also turned a quarter about z). Returns the
+    stations (2, 3) and each point's station index, in the file's point order."""
+    rng = np.random.default_rng(4)
+    stations = np.array([[-0.5, 0.0, 3.0], [0.5, 0.0, -3.0]])
+    turns = [np.array([1.0, 0.0, 0.0, 0.0]),
+             np.array([np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)])]  # w x y z
+    e57 = pye57.E57(str(path), mode="w")
+    for side, (station, turn) in enumerate(zip(stations, turns, strict=True)):
+        xy = rng.uniform([-1, -1], [0, 1], size=(700, 2)) + [side, 0]
+        world = np.c_[xy, np.zeros(len(xy))]
+        w, x, y, z = turn  # world = R local + t, so local = R^T (world - t)
+        rot = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        local = (world - station) @ rot
+        e57.write_scan_raw({"cartesianX": local[:, 0], "cartesianY": local[:, 1],
+                            "cartesianZ": local[:, 2]}, rotation=turn, translation=station)
+    e57.close()
+    return stations, np.repeat([0, 1], 700)
+
+
+def test_orient_sensor_faces_each_point_to_its_own_station(tmp_path, model_dir):
+    """Two stations on opposite sides of one wall: every normal faces the station of the scan
+    its point came from (one shared viewpoint would get half of them wrong)."""
+    pye57 = pytest.importorskip("pye57")
+    stations, own = _wall_scans(tmp_path / "wall.e57", pye57)
+    assert _run(tmp_path / "wall.e57", "-o", tmp_path / "wall.ply", "--ckpt", model_dir,
+                "--orient", "sensor") == 0
+    out = io.read_cloud(tmp_path / "wall.ply")
+    towards_own = np.sum(out.normals * (stations[own] - out.points), axis=1)
+    towards_other = np.sum(out.normals * (stations[1 - own] - out.points), axis=1)
+    assert (towards_own > 0).all()
+    # The wall is flat, so the normals are close to +-z and the two stations disagree.
+    assert (towards_other < 0).mean() > 0.9
+    np.testing.assert_array_equal(np.sign(out.normals[:, 2]).astype(int), np.where(own, -1, 1))
+
+
+def test_orient_sensor_without_a_recorded_sensor_is_a_clear_error(tmp_path, model_dir, cloud,
+                                                                  capsys):
+    np.savetxt(tmp_path / "c.xyz", cloud)
+    assert _run(tmp_path / "c.xyz", "-o", tmp_path / "o.xyz", "--ckpt", model_dir,
+                "--orient", "sensor") == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "c.xyz") in err and "records no sensor" in err
+    assert "Traceback" not in err and not (tmp_path / "o.xyz").exists()
+
+
+def test_nan_and_zero_input_normals_are_replaced(tmp_path, model_dir, cloud):
+    """PCL and Open3D exports hold NaN or (0, 0, 0) normals: the command replaces them."""
+    rows = np.c_[cloud, cloud]
+    rows[:15, 3:] = np.nan
+    rows[15:20, 3:] = 0.0
+    header = "x y z normal_x normal_y normal_z"
+    np.savetxt(tmp_path / "c.txt", rows, fmt="%.6f", header=header, comments="")
+    assert _run(tmp_path / "c.txt", "-o", tmp_path / "o.txt", "--ckpt", model_dir) == 0
+    out = io.read_cloud(tmp_path / "o.txt")
+    np.testing.assert_allclose(np.linalg.norm(out.normals, axis=1), 1, atol=1e-5)
+    model = predict.resolve_model(model_dir)
+    np.testing.assert_allclose(out.normals, predict.predict_normals(
+        model, io.read_cloud(tmp_path / "c.txt", normals="replace").points), atol=1e-5)
+
+
+def test_a_folder_with_a_note_a_corrupt_file_and_two_clouds(tmp_path, model_dir, cloud,
+                                                            capsys):
+    """Both good clouds are written (a .pcd among them), the note and the corrupt file are
+    named, and the status is non-zero."""
+    pypcd4 = pytest.importorskip("pypcd4")
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    np.savetxt(folder / "n10.xyz", cloud, fmt="%.6f")
+    (folder / "notes.txt").write_text("scanned on Tuesday, tripod 2\n")
+    (folder / "broken.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vert")
+    pypcd4.PointCloud.from_xyz_points(cloud).save(str(folder / "bunny.pcd"))
+    code = cli.main(["predict", str(folder), "-o", str(tmp_path / "out"), "--ckpt", model_dir,
+                     "-q"])
+    assert code != 0
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["bunny.pcd", "n10.xyz"]
+    err = capsys.readouterr().err
+    assert str(folder / "notes.txt") in err and str(folder / "broken.ply") in err
+    assert "2 written" in err and "2 failed" in err and "Traceback" not in err
+    back = io.read_cloud(tmp_path / "out" / "bunny.pcd")
+    np.testing.assert_allclose(back.points, cloud, atol=1e-6)
+    assert back.normals is not None and back.normals.shape == cloud.shape
+
+
+def test_picture_of_the_result(tmp_path, model_dir, cloud):
+    np.savetxt(tmp_path / "c.xyz", cloud, fmt="%.6f")
+    assert _run(tmp_path / "c.xyz", "-o", tmp_path / "o.xyz", "--ckpt", model_dir,
+                "--picture") == 0
+    png = tmp_path / "o.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000

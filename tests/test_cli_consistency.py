@@ -23,25 +23,32 @@ def _no_work(monkeypatch):
         pytest.fail("work started before the arguments were checked")
 
     for module, name in ((predict, "resolve_model"), (predict, "load_default_model"),
-                         (predict, "predict_normals"), (inference, "load_model"),
+                         (predict, "cloud_normals"), (inference, "load_model"),
                          (jaxnormals.datasets, "ensure_builtin")):
         monkeypatch.setattr(module, name, fail)
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"k": 0}, "k must be a positive integer"),
-    ({"orient": True, "k": 2.5}, "k must be a positive integer"),
-    ({"viewpoint": (1.0, 2.0)}, "viewpoint must be 3 finite numbers"),
-    ({"viewpoint": (0.0, float("nan"), 1.0)}, "viewpoint must be 3 finite numbers"),
+    ({"settings": ["inference.orient_neighbours=0"]}, "orient_neighbours must be >= 1"),
+    ({"orient": "sideways"}, "orientation must be one of none, consistent, towards, sensor"),
+    ({"orient": (1.0, 2.0)}, "a point to face must be 3 finite numbers"),
+    ({"orient": (0.0, float("nan"), 1.0)}, "a point to face must be 3 finite numbers"),
+    ({"neighbourhood": "knn:2"}, "needs an integer K >= 3"),
+    ({"neighbourhood": "radius:-1"}, "needs a finite R > 0"),
+    ({"preset": "quick"}, "preset must be one of exact, balanced, fast"),
+    ({"batch_size": 0}, "batch_size must be an integer >= 1"),
 ])
-def test_library_checks_k_and_viewpoint_before_predicting(monkeypatch, tmp_path, kwargs, match):
+def test_library_checks_its_choices_before_predicting(monkeypatch, tmp_path, kwargs, match):
+    from jaxnormals.options import PredictOptions
+
     _no_work(monkeypatch)
     points = np.random.default_rng(0).normal(size=(50, 3))
     with pytest.raises(InputError, match=match):
         predict.estimate_normals(points, **kwargs)
     np.savetxt(tmp_path / "c.xyz", points)
     with pytest.raises(InputError, match=match):
-        predict.predict_file(tmp_path / "c.xyz", tmp_path / "o.xyz", **kwargs)
+        predict.write_normals([tmp_path / "c.xyz"], tmp_path / "o.xyz",
+                              PredictOptions(**kwargs))
     assert not (tmp_path / "o.xyz").exists()
 
 

@@ -268,10 +268,10 @@ def test_star_prism_on_edges_or_caps():
 
 # --- the built-in dataset -------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def small_builtin(tmp_path_factory):
-    return builtin.generate_builtin(tmp_path_factory.mktemp("builtin"), num_points=2000,
-                                    num_pidx=300, progress=False)
+@pytest.fixture
+def small_builtin(builtin_data):
+    """The session's built-in dataset (conftest): 2,000 points and 100 indices per cloud."""
+    return builtin_data
 
 
 def test_builtin_lists_follow_pcpnet(small_builtin):
@@ -293,7 +293,7 @@ def test_builtin_lists_follow_pcpnet(small_builtin):
     assert read_shape_list(root / pcpnet.TEST_ALL_LIST) == every
     assert set(train).isdisjoint(every)
     clouds = pcpnet.load_split(root, "testset_vardensity_striped.txt")
-    assert all(c.points.shape == (2000, 3) and c.pidx.shape == (300,) for c in clouds)
+    assert all(c.points.shape == (2000, 3) and c.pidx.shape == (100,) for c in clouds)
     assert all(np.allclose(np.linalg.norm(c.normals, axis=1), 1, atol=1e-5) for c in clouds)
     # each cloud fits a unit bounding box (fresh samples may poke out by a hair)
     assert all(np.abs(c.points).max() < 0.51 for c in clouds)

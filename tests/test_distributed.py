@@ -2,8 +2,9 @@
 
 Each two-process test starts two Python processes that call `jax.distributed.initialize`
 with a coordinator on 127.0.0.1 (Gloo collectives on CPU) and checks the result against one
-process: prediction bit for bit (the files written are byte-identical), training within
-float32 rounding (the gradient mean is reduced in another order).
+process: prediction bit for bit (the files written are byte-identical), training bit for
+bit against one process holding as many CPU devices (the same SPMD program per device). The
+pure pieces and the local-device split run by default; the two-process tests with ``-m slow``.
 """
 
 import json
@@ -64,8 +65,7 @@ def run_processes(commands: list[list[str]], cwd: Path) -> list[subprocess.Compl
 
 
 def distributed_flags(port: int, process: int) -> list[str]:
-    return ["--distributed", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-            "--process-id", str(process)]
+    return ["--distributed", f"127.0.0.1:{port},2,{process}"]
 
 
 # --- pure pieces, in this process -------------------------------------------------------
@@ -109,11 +109,12 @@ def test_initialize_checks_its_arguments_before_jax():
         distributed.initialize(environ={"JAX_NUM_PROCESSES": "two"})
 
 
-def test_cli_refuses_process_options_without_distributed(capsys):
+def test_cli_refuses_a_process_index_out_of_range(capsys):
     with pytest.raises(SystemExit) as stop:
-        cli_main(["predict", "a.xyz", "-o", "b.xyz", "--process-id", "1"])
+        cli_main(["predict", "a.xyz", "-o", "b.xyz", "--distributed", "h:1,2,2"])
     assert stop.value.code == 2
-    assert "--process-id needs --distributed" in capsys.readouterr().err
+    assert "the process index 2 must be below the number of processes 2" in \
+        capsys.readouterr().err
 
 
 def test_train_batches_rows_of_shards_rebuild_the_sharded_batch():
@@ -183,16 +184,17 @@ def printed(proc: subprocess.CompletedProcess) -> list[str]:
     return [x for x in proc.stdout.splitlines() if not x.startswith("[Gloo]")]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("extra", [
-    ["--fast-variation", "0.01", "--wide-variation", "0.05"],
-    ["--neighbours", "40", "--fast-variation", "0", "--share-angle", "20"],
-    pytest.param(["--neighbours", "40"], marks=pytest.mark.slow)],
+    ["--set", "inference.fast_variation=0.01", "--set", "inference.wide_variation=0.05"],
+    ["--neighbourhood", "knn:40", "--set", "inference.share_angle=20"],
+    ["--neighbourhood", "knn:40"]],
     ids=["bbox-fast", "knn-shared", "knn"])
 def test_two_processes_predict_one_cloud_as_one_process(exported, tmp_path, extra, capsys):
     cloud = tmp_path / "cloud.xyz"
     np.savetxt(cloud, flat_and_curved(1331), fmt="%.6f")  # uneven shares, several blocks
-    common = ["predict", str(cloud), "--ckpt", str(exported), "--no-progress",
-              "--chunk-size", "256", *extra]
+    common = ["predict", str(cloud), "--ckpt", str(exported),
+              "--set", "inference.chunk_size=256", *extra]
     assert cli_main([*common, "-o", str(tmp_path / "one.xyz")]) == 0
     one = capsys.readouterr().out.splitlines()
     port = free_port()
@@ -205,16 +207,17 @@ def test_two_processes_predict_one_cloud_as_one_process(exported, tmp_path, extr
     assert printed(two[1]) == []
     assert len(printed(two[0])) == len(one) == 2
     assert "1331 points" in printed(two[0])[1]
-    if "--share-angle" in extra:  # the tier ran: its anchors and shares cross processes
-        assert "; shared tier on " in printed(two[0])[0]
+    if "inference.share_angle=20" in extra:  # the tier ran: anchors and shares cross
+        assert ", shared " in printed(two[0])[0]
 
 
+@pytest.mark.slow
 def test_two_processes_share_many_files_as_one_process(exported, tmp_path, capsys):
     inputs = tmp_path / "in"
     inputs.mkdir()
     for i, n in enumerate((300, 500, 400)):
         np.savetxt(inputs / f"c{i}.xyz", flat_and_curved(n, seed=i), fmt="%.6f")
-    common = ["predict", str(inputs), "--ckpt", str(exported), "--no-progress"]
+    common = ["predict", str(inputs), "--ckpt", str(exported)]
     assert cli_main([*common, "-o", str(tmp_path / "one")]) == 0
     capsys.readouterr()
     port = free_port()
@@ -226,9 +229,9 @@ def test_two_processes_share_many_files_as_one_process(exported, tmp_path, capsy
     assert sorted(p.name for p in (tmp_path / "two").iterdir()) == names
     for name in names:
         assert (tmp_path / "two" / name).read_bytes() == (tmp_path / "one" / name).read_bytes()
-    # Process 0 reports every file (two lines each), process 1 none.
+    # Process 0 reports every file (two lines each) and the count, process 1 nothing.
     assert printed(two[1]) == []
-    assert len(printed(two[0])) == 6
+    assert len(printed(two[0])) == 7 and printed(two[0])[-1] == "3 written, 0 skipped, 0 failed"
     assert all(f"{name}:" in two[0].stdout for name in names)
 
 
@@ -250,47 +253,53 @@ def write_pcpnet(folder: Path) -> Path:
     return folder
 
 
+@pytest.mark.slow
 def test_two_processes_train_as_one_process(tmp_path):
-    """Two processes, each sampling its half of every batch, train as one process.
+    """Two processes, each sampling its half of every batch and holding one CPU device, train
+    bit for bit as one process holding two CPU devices, with the tiny preset as it trains
+    (Adam, max pooling).
 
-    Mean pooling and SGD, so that the difference stays the float32 rounding of the
-    gradient mean (reduced across processes in another order; observed 1.8e-6 after 4
-    steps). With max pooling a rounding-level difference that changes a patch's winning
-    point changes its gradient and grows (losses 2e-3 apart at step 3 here); with Adam the
-    parameters whose true gradient is 0 (biases a BatchNorm cancels) differ by up to the
-    learning rate per step."""
+    Why exact: both runs execute the same SPMD program, one shard per device, so each device
+    computes the same bits; every cross-device reduction (the gradient mean, BatchNorm's batch
+    statistics) then adds two per-device partials, and a + b == b + a in IEEE arithmetic, so
+    the reduction's order cannot change the result either. No tolerance is needed, and none is
+    CPU-dependent. (One device against two is a different blocking of every sum; that step is
+    checked to rounding in test_training's one-against-two-devices test.)
+    """
     data = write_pcpnet(tmp_path / "data")
     # 2 shapes x 32 patches / 16 = 4 steps, then validation and the checkpoints.
     overrides = [f"data.data_dir={data}", "data.train_list=train.txt",
-                 "data.val_list=val.txt", "train.epochs=1", "data.batch_shards=2",
-                 "train.optimizer=sgd", "train.learning_rate=0.05", "model.pooling=mean"]
-    config = config_lib.override(config_lib.load_preset(CONFIGS / "tiny.py"), overrides)
-    one = training.train_and_evaluate(config, tmp_path / "one", progress=False)
-    assert one["steps"] == 4
-    port = free_port()
+                 "data.val_list=val.txt", "train.epochs=1", "data.batch_shards=2"]
     command = [sys.executable, str(ROOT / "train.py"), "--config", str(CONFIGS / "tiny.py"),
-               "--workdir", str(tmp_path / "two"), "--no-progress",
-               *[a for o in overrides for a in ("--set", o)]]
-    two = run_processes([command + distributed_flags(port, i) for i in range(2)], tmp_path)
-    summary = json.loads(printed(two[0])[-1])
-    assert summary["steps"] == 4 and printed(two[1]) == []
-    # The checkpoint both processes saved equals one process's final state to float32
-    # rounding, after updates far larger than that.
-    saved = load_model(tmp_path / "two", which="last").variables
-    final = jax.device_get(one["final_state"].variables)
+               "--no-progress", *[a for o in overrides for a in ("--set", o)]]
+    one = subprocess.run(command + ["--workdir", str(tmp_path / "one")], cwd=tmp_path,
+                         env=env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+                         capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert one.returncode == 0, one.stderr[-4000:]
+    port = free_port()
+    two = run_processes([command + ["--workdir", str(tmp_path / "two")]
+                         + distributed_flags(port, i) for i in range(2)], tmp_path)
+    alone, summary = json.loads(printed(one)[-1]), json.loads(printed(two[0])[-1])
+    assert summary["steps"] == alone["steps"] == 4, (summary, alone)
+    assert printed(two[1]) == [], two[1].stdout
+    # Both processes saved one process's final state exactly, after real updates.
+    config = config_lib.override(config_lib.load_preset(CONFIGS / "tiny.py"), overrides)
     start = training.create_train_state(config, jax.random.key(config.train.seed)).variables
+    saved = load_model(tmp_path / "two", which="last").variables
+    final = load_model(tmp_path / "one", which="last").variables
     moved = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
                          final["params"], jax.device_get(start["params"]))
-    assert max(jax.tree.leaves(moved)) > 1e-2
-    chex.assert_trees_all_close(saved, final, atol=1e-5, rtol=1e-4)
-    assert summary["val_rmse"] == pytest.approx(one["val_rmse"], abs=1e-3)
+    assert max(jax.tree.leaves(moved)) > 1e-3, moved
+    chex.assert_trees_all_equal(saved, final)
+    assert summary["val_rmse"] == alone["val_rmse"], (summary, alone)
     # Process 0 alone wrote the log and the header, with the shards saved resolved.
-    logged = [json.loads(x) for x in (tmp_path / "two" / "metrics.jsonl").read_text().split("\n")
-              if x]
-    alone = [json.loads(x) for x in (tmp_path / "one" / "metrics.jsonl").read_text().split("\n")
-             if x]
-    assert len(logged) == len(alone) == 2
-    assert logged[0]["loss"] == pytest.approx(alone[0]["loss"], rel=1e-5)
+    logged, single = ([json.loads(x) for x in (tmp_path / run / "metrics.jsonl").read_text()
+                       .split("\n") if x] for run in ("two", "one"))
+    assert len(logged) == len(single) == 2
+    timing = ("patches_per_s", "wall_s")
+    assert ([{k: v for k, v in r.items() if k not in timing} for r in logged]
+            == [{k: v for k, v in r.items() if k not in timing} for r in single])
+    assert "loss" in logged[0] and "val_rmse" in logged[1]
     assert config_lib.load_json(tmp_path / "two" / "config.json").data.batch_shards == 2
 
 

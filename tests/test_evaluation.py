@@ -17,7 +17,7 @@ from jaxnormals.datasets import TEST_CATEGORIES, generate_builtin
 from jaxnormals.datasets.pcpnet import VALIDATION_LIST
 from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.evaluation import Method, MethodOutput
-from jaxnormals.io import PointCloud, read_shape_list, write_pcpnet_cloud, write_shape_list
+from jaxnormals.io import PCPNetShape, read_shape_list, write_pcpnet_cloud, write_shape_list
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import evaluate  # noqa: E402  (the top-level script)
@@ -177,9 +177,9 @@ def test_pca_through_the_pipeline_on_a_plane_and_sphere(tmp_path):
     sphere = rng.normal(size=(4000, 3))
     sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
     data = tmp_path / "data"
-    write_pcpnet_cloud(data, PointCloud("plane", plane.astype(np.float32),
+    write_pcpnet_cloud(data, PCPNetShape("plane", plane.astype(np.float32),
                                         plane_n.astype(np.float32), None, np.arange(0, 2000, 7)))
-    write_pcpnet_cloud(data, PointCloud("sphere", sphere.astype(np.float32),
+    write_pcpnet_cloud(data, PCPNetShape("sphere", sphere.astype(np.float32),
                                         (-sphere).astype(np.float32), None, None))
     write_shape_list(data / "testset_no_noise.txt", ["plane"])
     write_shape_list(data / "testset_low_noise.txt", ["sphere"])
@@ -376,3 +376,120 @@ def test_radii_runs_the_same_networks_at_other_radii(data_copy, tmp_path, capsys
     assert "--radii applies to checkpoints" in capsys.readouterr().err
     with pytest.raises(ConfigError, match=r"-1.0 is not in \(0, 1\)"):
         at_radii(model, (0.02, -1.0))
+
+
+def _write_normals(folder: Path, name: str, rows: np.ndarray) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    np.savetxt(folder / f"{name}.normals", rows, fmt="%.9f")
+
+
+def test_stored_normals_are_scored_like_any_method(dataset, tmp_path):
+    # Three folders for the mini list, half the files one row per point, half per .pidx
+    # point: the ground truth (error 0), the same with random signs (still 0: unoriented),
+    # and the truth turned by a known per-cloud angle at every point (error = that angle).
+    from jaxnormals.io import read_pcpnet_cloud
+
+    names = read_shape_list(dataset / "mini.txt")
+    rng = np.random.default_rng(5)
+    for i, n in enumerate(names):
+        c = read_pcpnet_cloud(dataset, n)
+        gt = c.normals.astype(np.float64)
+        signs = np.where(rng.random(len(gt)) < 0.5, -1.0, 1.0)[:, None]
+        turned = _rotated_by(gt, np.full(len(gt), _angle_for(n)), seed=i)
+        rows = slice(None) if i % 2 else c.pidx  # per point, or per .pidx point
+        _write_normals(tmp_path / "exact", n, gt[rows])
+        _write_normals(tmp_path / "flipped", n, (2.5 * signs * gt)[rows])
+        _write_normals(tmp_path / "turned", n, turned[rows])
+    methods = [evaluation.normals_folder_method(tmp_path / f, name=f)
+               for f in ("exact", "flipped", "turned")]
+    res = evaluation.evaluate_methods(dataset, "mini.txt", methods, out_dir=tmp_path / "out",
+                                      baseline_kinds=["pca"], k_sweep=(18,), plots=False,
+                                      progress=False)
+    cats = _category_clouds(dataset, names)
+    assert list(res.table) == ["exact", "flipped", "turned", "PCA (k=18)"]
+    for f in ("exact", "flipped"):
+        assert list(res.table[f]) == [*CATS, "Average"]
+        assert max(res.table[f].values()) < 1e-3
+    want = {c: np.mean([_angle_for(n) for n in cats[c]]) for c in CATS}
+    for c in CATS:
+        assert res.table["turned"][c] == pytest.approx(want[c], abs=1e-3)
+    assert res.table["turned"]["Average"] == pytest.approx(np.mean(list(want.values())),
+                                                           abs=1e-3)
+    assert all(res.per_cloud["turned"][n]["num_points"] == 200 for n in names)
+
+
+def test_normals_flag_adds_a_column_and_resume_follows_the_files(data_copy, tmp_path, capsys):
+    from jaxnormals.io import read_pcpnet_cloud
+
+    names = read_shape_list(data_copy / "mini.txt")[1:3]  # No noise, Low
+    write_shape_list(data_copy / "two_stored.txt", names)
+    for n in names:
+        c = read_pcpnet_cloud(data_copy, n)
+        _write_normals(tmp_path / "peer", n, _rotated_by(c.normals.astype(np.float64),
+                                                          np.full(len(c.points), 7.0), seed=0))
+    out = tmp_path / "out"
+    argv = ["--normals", f"peer k=7={tmp_path / 'peer'}", "--baselines", "pca",
+            "--k-sweep", "18", "--data", str(data_copy), "--testset", "two_stored.txt",
+            "--out", str(out), "--no-progress", "--no-plots"]
+    assert evaluate.main(argv) == 0
+    assert "peer k=7" in capsys.readouterr().out
+    doc = json.loads((out / "results.json").read_text())
+    assert list(doc["methods"]) == ["peer k=7", "PCA (k=18)"]
+    assert list(doc["methods"]["peer k=7"]) == ["No noise", "Low", "Average"]
+    assert doc["methods"]["peer k=7"]["Low"] == pytest.approx(7.0, abs=1e-3)
+    assert doc["methods"]["peer k=7"]["Average"] == pytest.approx(7.0, abs=1e-3)
+    # New files in the folder: the saved records are not reused.
+    for n in names:
+        c = read_pcpnet_cloud(data_copy, n)
+        _write_normals(tmp_path / "peer", n, c.normals[c.pidx])
+    assert evaluate.main(argv) == 0
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["methods"]["peer k=7"]["Average"] == pytest.approx(0.0, abs=1e-3)
+
+
+def test_stored_normals_errors_name_the_file(data_copy, tmp_path, capsys):
+    from jaxnormals.io import read_pcpnet_cloud
+
+    names = read_shape_list(data_copy / "mini.txt")[:2]
+    write_shape_list(data_copy / "two.txt", names)
+    peer = tmp_path / "peer"
+    clouds = {n: read_pcpnet_cloud(data_copy, n) for n in names}
+    for n in names:
+        _write_normals(peer, n, clouds[n].normals)
+
+    def fails(*extra: str) -> str:
+        rc = evaluate.main(["--normals", f"peer={peer}", "--baselines", "none", "--data",
+                            str(data_copy), "--testset", "two.txt", "--out",
+                            str(tmp_path / "out"), "--no-progress", "--no-plots",
+                            "--recompute", *extra])
+        err = capsys.readouterr().err
+        assert rc == 2 and err.startswith("error: ") and "Traceback" not in err
+        return err
+
+    # A missing file: named, before any work.
+    (peer / f"{names[1]}.normals").unlink()
+    err = fails()
+    assert f"{peer / names[1]}.normals" in err and repr(names[1]) in err
+    assert not (tmp_path / "out").exists()
+    # A row count that is neither N nor the .pidx count: the file, both counts expected, found.
+    _write_normals(peer, names[1], clouds[names[1]].normals[:-1])
+    err = fails()
+    assert f"{names[1]}.normals" in err and "expected 3000" in err and "or 200" in err
+    assert "found 2999" in err
+    # A NaN row (evaluated or not): the file and its line.
+    bad = clouds[names[1]].normals.copy()
+    bad[41] = np.nan
+    _write_normals(peer, names[1], bad)
+    err = fails()
+    assert f"{names[1]}.normals:42: NaN or infinite normal" in err
+    # One row per .pidx point cannot be scored at every point.
+    _write_normals(peer, names[1], clouds[names[1]].normals[clouds[names[1]].pidx])
+    err = fails("--all-points")
+    assert "one per .pidx point" in err and "all its 3000 points" in err
+    # Malformed flags.
+    assert evaluate.main(["--normals", str(peer), "--no-progress"]) == 2
+    assert "--normals expects NAME=DIR" in capsys.readouterr().err
+    assert evaluate.main(["--normals", f"x={tmp_path / 'nowhere'}", "--no-progress"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert evaluate.main(["--normals", f"x={peer}", "--baselines-only", "--no-progress"]) == 2
+    assert "cannot be combined" in capsys.readouterr().err

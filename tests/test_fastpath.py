@@ -109,9 +109,14 @@ def test_the_wide_tier_takes_noisy_flat_points_with_their_wide_pca_normal(tiny_k
     # ... and the ridge's crease goes to the network
     crease = np.abs(pts[query, 0] - 0.5) < 0.05
     assert rest[crease].mean() > 0.9
-    # a fast_variation of 0 turns both tiers off; a wide_variation of 0 the wide one only
-    np.testing.assert_array_equal(predict.predict_normals(
-        tiny_knn, pts, query, fast_variation=0.0, wide_variation=0.01), full)
+    # the stages are independent: a fast_variation of 0 leaves the wide one on its own, a
+    # wide_variation of 0 the small one
+    summary = {}
+    alone = predict.predict_normals(tiny_knn, pts, query, fast_variation=0.0,
+                                    wide_variation=0.01, summary=summary)
+    assert summary["fast_tiers"] == [[512, 0.01]]
+    assert summary["fast_shares"] == pytest.approx([(wide < 0.01).mean()])
+    np.testing.assert_array_equal(alone[wide < 0.01], wide_pca[wide < 0.01])
     summary = {}
     predict.predict_normals(tiny_knn, pts, query, fast_variation=0.01, wide_variation=0.0,
                             summary=summary)
@@ -142,13 +147,14 @@ def test_the_command_reports_each_tier_and_a_knn_models_counts(tiny_knn, tmp_pat
     cloud = tmp_path / "plane.xyz"
     np.savetxt(cloud, _noisy_plane_with_a_ridge(), fmt="%.6f")
     assert cli.main(["predict", str(cloud), "-o", str(tmp_path / "out.xyz"), "--ckpt", str(run),
-                     "--no-progress", "--fast-variation", "0.01",
-                     "--wide-variation", "0.01"]) == 0
+                     "--set", "inference.fast_variation=0.01", "--set",
+                     "inference.wide_variation=0.01"]) == 0
     first, second = capsys.readouterr().out.splitlines()
-    assert "(16-point PCA " in first and ", 512-point PCA " in first
+    assert "normals from network " in first and ", flat PCA " in first
+    assert ", wide PCA " in first
     assert "model run (knn 48)" in second
     assert cli.main(["predict", str(cloud), "-o", str(tmp_path / "off.xyz"), "--ckpt", str(run),
-                     "--no-progress", "--wide-variation", "0.5"]) == 2
+                     "-q", "--set", "inference.wide_variation=0.5"]) == 2
     assert "wide_variation must be in [0, 1/3]" in capsys.readouterr().err
 
 
@@ -165,9 +171,9 @@ def _mostly_noisy_plane(n, clean_share, seed=0):
 
 
 def test_a_tier_is_skipped_when_its_probe_finds_almost_nothing_flat(monkeypatch):
-    from jaxnormals.inference import clouds
+    from jaxnormals.inference import clouds, stages
 
-    n = clouds.TIER_PROBE_FROM + 5000
+    n = stages.TIER_PROBE_FROM + 5000
     pts, clean = _mostly_noisy_plane(n, clean_share=0.004)
     query = np.arange(n)
     _, variation = baselines.pca_with_variation(pts, query, k=16)
@@ -180,13 +186,13 @@ def test_a_tier_is_skipped_when_its_probe_finds_almost_nothing_flat(monkeypatch)
     out = np.zeros((n, 3), np.float32)
     taken, counts = clouds.classical_tiers(pts, query, [(16, 0.016)], out)
     assert counts == [0] and not taken.any() and not out.any()
-    assert rows == [clouds.TIER_PROBE]   # the probe only, no pass over every point
+    assert rows == [stages.TIER_PROBE]   # the probe only, no pass over every point
 
 
 def test_a_tier_whose_probe_finds_flat_points_runs_the_full_rule():
-    from jaxnormals.inference import clouds
+    from jaxnormals.inference import clouds, stages
 
-    n = clouds.TIER_PROBE_FROM + 5000
+    n = stages.TIER_PROBE_FROM + 5000
     pts, clean = _mostly_noisy_plane(n, clean_share=0.2)
     query = np.arange(n)
     pca, variation = baselines.pca_with_variation(pts, query, k=16)

@@ -218,5 +218,5 @@ def test_inference_dtype_is_checked_in_configs_and_files(tmp_path):
     cloud = tmp_path / "c.xyz"
     np.savetxt(cloud, _sphere(100))
     with pytest.raises(InputError, match="dtype must be one of"):
-        predict.predict_files([cloud], tmp_path / "out.xyz", dtype="half")
+        predict.write_normals([cloud], tmp_path / "out.xyz", predict.PredictOptions(dtype="half"))
     assert not (tmp_path / "out.xyz").exists()

@@ -11,7 +11,7 @@ import pytest
 
 from jaxnormals.errors import InputError
 from jaxnormals.io import (
-    PointCloud,
+    PCPNetShape,
     pcpnet,
     read_cloud,
     read_pcpnet_cloud,
@@ -23,12 +23,12 @@ from jaxnormals.io import (
 
 
 @pytest.fixture
-def cloud() -> PointCloud:
+def cloud() -> PCPNetShape:
     rng = np.random.default_rng(0)
     n = 200
     normals = rng.standard_normal((n, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    return PointCloud("shape100k", rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+    return PCPNetShape("shape100k", rng.uniform(-1, 1, (n, 3)).astype(np.float32),
                       normals.astype(np.float32),
                       rng.standard_normal((n, 2)).astype(np.float32),
                       rng.choice(n, 50, replace=False).astype(np.int64))
@@ -276,7 +276,7 @@ def test_text_comments_and_pts_header(tmp_path):
 
 def test_general_cloud_errors(tmp_path):
     with pytest.raises(InputError, match=r"\.obj'.*\.ply, \.xyz, \.pts, \.txt, \.csv, \.npy, "
-                                         r"\.las, \.laz, \.e57"):
+                                         r"\.pcd, \.las, \.laz, \.e57"):
         read_cloud(tmp_path / "a.obj")
     vertex = np.array([(0.0, 1.0)], dtype=[("u", "f4"), ("v", "f4")])
     plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")]).write(
@@ -333,3 +333,23 @@ def test_write_errors(tmp_path):
     with pytest.raises(InputError, match="normals: 1 rows but there are 2 points"):
         write_cloud(tmp_path / "a.xyz", np.zeros((2, 3)), np.ones((1, 3)))
     assert os.listdir(tmp_path) == []
+
+
+def test_written_files_get_the_permissions_of_a_plain_open(tmp_path):
+    """A new output is 0o666 less the umask (mkstemp alone would leave it owner-only); an
+    existing file keeps its own mode when it is replaced."""
+    from jaxnormals.io import atomic_write
+
+    old = os.umask(0o022)
+    try:
+        atomic_write(tmp_path / "new.xyz", b"0 0 0\n")
+        assert (tmp_path / "new.xyz").stat().st_mode & 0o777 == 0o644
+        os.umask(0o027)
+        atomic_write(tmp_path / "other.xyz", b"0 0 0\n")
+        assert (tmp_path / "other.xyz").stat().st_mode & 0o777 == 0o640
+        (tmp_path / "new.xyz").chmod(0o664)
+        atomic_write(tmp_path / "new.xyz", b"1 1 1\n")
+        assert (tmp_path / "new.xyz").stat().st_mode & 0o777 == 0o664
+        assert (tmp_path / "new.xyz").read_bytes() == b"1 1 1\n"
+    finally:
+        os.umask(old)

@@ -132,7 +132,7 @@ def test_header_comma_delimiter_and_cloudcompare_style(tmp_path):
     io.save_cloud(tmp_path / "b.csv", io.with_normals(cloud, np.float32([[1, 0, 0], [0, 0, 1]])))
     assert (tmp_path / "b.csv").read_text() == ("# exported by a test\n"
                                                 "//X,Y,Z,Intensity,Nx,Ny,Nz\n"
-                                                "0.5,1,2,17,1,0,0\n3.0,4,5,18,0,0,1\n")
+                                                "0.5,1,2,17,1,0,0\n3,4,5,18,0,0,1\n")
     (tmp_path / "s.txt").write_text("x;y;z\n1;2;3\n4;5;6\n")
     np.testing.assert_array_equal(io.read_cloud(tmp_path / "s.txt").points, [[1, 2, 3], [4, 5, 6]])
 

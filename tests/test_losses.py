@@ -111,6 +111,31 @@ def test_finite_gradients_on_degenerate_patch():
                                patches, config=config, train=True)
         return multitask_loss(extras, batch)[0]
 
-    loss, grads = jax.value_and_grad(loss_fn)(variables["params"])
+    loss, grads = jax.jit(jax.value_and_grad(loss_fn))(variables["params"])
     assert np.isfinite(loss)
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))
+
+
+def test_plane_loss_is_exact_and_has_finite_gradients_at_extreme_logits():
+    """BCE from logits +-1e30 to 0 against float64 by hand: each float32 term is within a
+    few roundings (2^-24 relative) of its value, hence so is their mean (rtol 1e-5); the
+    gradient (sigmoid(x) - y) / 8 likewise (atol 1e-6 on values <= 1/8)."""
+    logits = jnp.array([[-1e30, -1e4, -30.0, 0.0, 30.0, 1e4, 1e30, 1e30]], jnp.float32)
+    labels = jnp.array([[0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0, 0.0]], jnp.float32)
+    loss = plane_loss(logits, labels)
+    # Hand-computed BCE: log(1 + exp(-x)) for label 1, log(1 + exp(x)) for label 0.
+    x, y = np.asarray(logits, np.float64), np.asarray(labels, np.float64)
+    truth = np.mean(np.logaddexp(0, -x) * y + np.logaddexp(0, x) * (1 - y))
+    np.testing.assert_allclose(float(loss[0]), truth, rtol=1e-5)
+    g = jax.grad(lambda z: jnp.sum(plane_loss(z, labels)))(logits)
+    assert all(np.isfinite(g).ravel())
+    sigmoid = 0.5 * (1 + np.tanh(x / 2))
+    np.testing.assert_allclose(g, (sigmoid - y) / x.shape[-1], atol=1e-6)
+
+
+def test_normal_loss_gradient_is_finite_at_a_perfect_or_flipped_prediction():
+    t = jnp.array([[0.0, 0.6, 0.8], [1.0, 0.0, 0.0]], jnp.float32)
+    for pred in (t, -t, jnp.zeros_like(t)):
+        for kind in ("euclidean", "squared"):
+            g = jax.grad(lambda p, kind=kind: jnp.sum(normal_loss(p, t, kind=kind)))(pred)
+            assert np.isfinite(g).all(), kind

@@ -16,7 +16,7 @@ from jaxnormals.datasets.builtin import MARKER
 from jaxnormals.datasets.merge import merge_datasets
 from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.io import (
-    PointCloud,
+    PCPNetShape,
     read_pcpnet_cloud,
     read_shape_list,
     write_pcpnet_cloud,
@@ -35,7 +35,7 @@ def _dataset(folder, prefix, *, value=0.0):
              pcpnet.TEST_ALL_LIST: [prefix + "t", prefix + "t" + MED]}
     for k, name in enumerate(n for names in lists.values() for n in names):
         pts = np.full((4, 3), value + k, np.float32)
-        write_pcpnet_cloud(folder, PointCloud(name, pts, np.tile(np.float32([0, 0, 1]), (4, 1)),
+        write_pcpnet_cloud(folder, PCPNetShape(name, pts, np.tile(np.float32([0, 0, 1]), (4, 1)),
                                               None, np.arange(2)))
     for list_file, names in lists.items():
         write_shape_list(folder / list_file, list(dict.fromkeys(names)))

@@ -131,10 +131,10 @@ def test_the_neighbourhood_overrides_and_summary(tiny_knn):
     # a radius that holds a handful of points warns and says what to do
     summary = {}
     predict.predict_normals(tiny_knn, pts, np.arange(200), radius=0.02, summary=summary)
-    assert any("too sparse" in w and "--radius" in w for w in summary["warnings"])
-    with pytest.raises(InputError, match="radius must be a finite number > 0"):
+    assert any("too sparse" in w and "radius:R" in w for w in summary["warnings"])
+    with pytest.raises(InputError, match="radius:R needs a finite R > 0"):
         predict.predict_normals(tiny_knn, pts, radius=-1.0)
-    with pytest.raises(InputError, match="neighbours must be an integer >= 3"):
+    with pytest.raises(InputError, match="knn:K needs an integer K >= 3"):
         predict.predict_normals(tiny_knn, pts, neighbours=2)
     with pytest.raises(InputError, match="not both"):
         predict.predict_normals(tiny_knn, pts, radius=0.1, neighbours=50)

@@ -29,7 +29,7 @@ def test_param_count_matches_widths(config):
 
 
 def test_paper_single_scale_size():
-    # Hand count of the widths in METHOD.md (QSTN + backbone + classifier + head).
+    # Hand count of the widths in ../shared/docs/METHOD.md (QSTN + backbone + classifier + head).
     assert netsize.expected_param_count(ModelConfig()) == 2_335_624
 
 
@@ -105,7 +105,7 @@ def test_bfloat16_compute_keeps_float32_outputs_and_params():
 
 def test_bfloat16_inference_products_accumulate_in_float32():
     """bf16 x bf16 -> f32 products (rounded to bf16 after the bias): XLA's CPU dot with a
-    bf16 output ran 3.5x slower on the network's shapes (bench/xla_cpu_flags.py)."""
+    bf16 output is much slower on the network's shapes (bench/xla_cpu_flags.py)."""
     config = tiny_model_config(dtype="bfloat16", scales=(0.02, 0.05))
     variables = jax.eval_shape(lambda: nets.init(jax.random.key(0), config))
     patches = jax.ShapeDtypeStruct((4, 2, config.num_points, 3), jnp.float32)

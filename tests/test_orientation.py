@@ -97,3 +97,39 @@ def test_duplicates_and_tiny_clouds_do_not_crash():
     assert (np.sum(out * np.concatenate([truth, truth]), axis=1) > 0).all()
     one = orient_mst(np.zeros((1, 3)), np.array([[0, 0, -1.0]]))
     assert one.shape == (1, 3)
+
+
+def test_orient_towards_sensors_faces_each_points_own_station():
+    from jaxnormals.orientation import orient_towards_sensors
+
+    rng = np.random.default_rng(4)
+    # A wall at x = 0 seen from two stations on either side: each point's normal must face
+    # the station that scanned it, whatever the sign it came with.
+    points = np.column_stack([np.zeros(200), rng.uniform(-1, 1, (200, 2))])
+    normals = np.tile([1.0, 0.0, 0.0], (200, 1)) * rng.choice([-1.0, 1.0], (200, 1))
+    sensors = np.array([[-5.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
+    index = (np.arange(200) % 2).astype(np.int32)
+    out = orient_towards_sensors(points, normals, sensors, index)
+    assert out.dtype == np.float32
+    np.testing.assert_array_equal(out[:, 0], np.where(index == 0, -1.0, 1.0))
+    # No index: every point belongs to sensors[0].
+    np.testing.assert_array_equal(orient_towards_sensors(points, normals, sensors)[:, 0], -1.0)
+    for bad_sensors, bad_index, match in [
+            (np.zeros((0, 3)), None, "sensors must be"), (sensors[:, :2], None, "sensors must be"),
+            (sensors, index[:10], "sensor_index must be"),
+            (sensors, index + 1, r"sensor_index must lie in \[0, 2\)")]:
+        with pytest.raises(InputError, match=match):
+            orient_towards_sensors(points, normals, bad_sensors, bad_index)
+
+
+def test_orient_normals_sensor_uses_the_files_sensors_or_says_there_are_none():
+    from jaxnormals import predict
+
+    points = np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    normals = np.tile([1.0, 0.0, 0.0], (3, 1))
+    out = predict.orient_normals(points, normals, "sensor", sensors=np.array([[-1.0, 0, 0],
+                                                                               [1.0, 0, 0]]),
+                                 sensor_index=np.array([0, 1, 0], np.int32))
+    np.testing.assert_array_equal(out[:, 0], [-1.0, 1.0, -1.0])
+    with pytest.raises(InputError, match="scan.e57: --orient sensor: the file records no"):
+        predict.orient_normals(points, normals, "sensor", name="scan.e57")

@@ -605,7 +605,7 @@ def npy_array(draw, *, valid: bool):
         arr = arr.reshape(-1)
     if kind == "dtype":
         arr = draw(st.sampled_from([np.array([["a", "b", "c"]]), np.zeros((2, 3), bool),
-                                    np.zeros(2, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])]))
+                                    np.zeros(2, dtype=[("a", "f4"), ("b", "f4"), ("c", "f4")])]))
     if kind in ("nan", "nan-field"):
         arr = arr.astype(np.float32)
         if kind == "nan-field" and ncols == 3:

@@ -143,3 +143,56 @@ def test_every_entry_point_restarts_itself_once_with_huge_pages(entry):
     starts = [line.strip() for line in done.stdout.splitlines() if line.startswith("start")]
     assert starts == ["start", "start " + runtime.HUGE_PAGES_TUNABLE], done.stdout + done.stderr
     assert done.returncode == 0 and done.stdout.strip().splitlines()[-1][:1].isalnum()
+
+
+@pytest.mark.parametrize("error", [PermissionError(13, "Permission denied"),
+                                   OSError(8, "Exec format error")])
+def test_a_restart_that_cannot_exec_goes_on_without_it(monkeypatch, capsys, error):
+    # os.execv itself is replaced (not the execv argument): the path a command takes.
+    def refuse(exe, argv):
+        raise error
+    monkeypatch.setattr(runtime, "huge_pages_wanted", lambda: True)
+    monkeypatch.setattr(runtime.os, "execv", refuse)
+    # Should a real exec happen anyway, it fails (no such interpreter) instead of restarting
+    # the test session.
+    monkeypatch.setattr(sys, "executable", "/nonexistent/python")
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.arena_max=2")
+    runtime.restart_with_huge_pages()   # returns: the command goes on in this process
+    assert runtime.os.environ["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=2"
+    err = capsys.readouterr().err
+    assert "without huge pages" in err and error.strerror in err and len(err.splitlines()) == 1
+    monkeypatch.delenv("GLIBC_TUNABLES")
+    runtime.restart_with_huge_pages()
+    assert "GLIBC_TUNABLES" not in runtime.os.environ
+
+
+def test_the_command_still_runs_when_its_restart_fails(monkeypatch, capsys):
+    def refuse(exe, argv):
+        raise PermissionError(13, "Permission denied", exe)
+    monkeypatch.setattr(runtime, "huge_pages_wanted", lambda: True)
+    monkeypatch.setattr(runtime.os, "execv", refuse)
+    monkeypatch.setattr(sys, "executable", "/nonexistent/python")
+    monkeypatch.setattr(sys, "argv", ["jaxnormals", "predict", "missing.xyz", "-o", "o.xyz"])
+    with pytest.raises(SystemExit) as done:
+        cli.entry_point()
+    assert done.value.code == 2   # the command ran: its own error about the missing input
+    err = capsys.readouterr().err
+    assert "without huge pages" in err and "missing.xyz" in err
+
+
+@pytest.mark.skipif(not runtime.huge_pages_wanted(), reason="no glibc >= 2.35 with THP madvise")
+def test_an_interpreter_this_user_cannot_execute_does_not_stop_the_command(tmp_path):
+    # A real exec refused by the kernel: sys.executable names a file without execute
+    # permission (as a venv under /root is to `nobody`).
+    blocked = tmp_path / "python"
+    blocked.write_text("")
+    blocked.chmod(0o644)
+    code = (f"import runpy, sys; sys.executable = {str(blocked)!r}; "
+            "sys.argv = ['jaxnormals', '--version']; "
+            "runpy.run_module('jaxnormals', run_name='__main__')")
+    env = {k: v for k, v in runtime.os.environ.items() if k != "GLIBC_TUNABLES"}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("jaxnormals ")
+    assert "without huge pages" in done.stderr and "Traceback" not in done.stderr

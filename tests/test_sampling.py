@@ -26,12 +26,13 @@ from jaxnormals.sampling import (
     tree_order,
 )
 
+from .conftest import plane_cloud, unit_sphere
+
 
 def _sphere(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    nrm = rng.normal(size=(n, 3))
-    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    return nrm.astype(np.float32), nrm.astype(np.float32)
+    """(n, 3) float32 points on the unit sphere and their normals (the same array)."""
+    points = unit_sphere(n, seed)
+    return points, points.copy()
 
 
 def _ball(points: np.ndarray, centre: int, radius: float) -> np.ndarray:
@@ -461,3 +462,27 @@ def test_leaf_rank_is_the_inverse_of_the_leaf_order_and_kept_by_the_sampler():
     np.testing.assert_array_equal(order, tree_order(sampler.tree, query))
     assert np.all(np.diff(rank[query[order]]) > 0)
     np.testing.assert_array_equal(leaf_rank(sampler.tree), rank)
+
+
+@pytest.mark.parametrize("case, points", [
+    ("all_equal", np.ones((50, 3))),
+    ("collinear", np.outer(np.linspace(0, 1, 40), [1.0, 2.0, 3.0])),
+    ("two_points", np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])),
+    ("smaller_than_a_patch", plane_cloud(10)),
+    ("scale_1e6", 1e6 * plane_cloud(300)),
+    ("scale_1e-6", 1e-6 * plane_cloud(300)),
+    ("far_outlier", np.concatenate([plane_cloud(300), [[1e6, -1e6, 1e6]]])),
+])
+def test_degenerate_clouds_give_finite_patches_in_the_unit_ball_or_a_clear_error(case, points):
+    """(test_inference_degenerate sends the same clouds through the networks.)"""
+    n = points.shape[0]
+    try:
+        sampler = PatchSampler(points, scales=(0.05,), num_points=64, name=case)
+    except InputError as exc:
+        assert case == "all_equal" and "zero extent" in str(exc)
+        return
+    patches = sampler.patches(np.arange(n), np.random.default_rng(0))
+    assert patches.shape == (n, 1, 64, 3) and np.isfinite(patches).all()
+    # (p - c) / r in float64, rounded to float32, its norm taken in float32: a norm <= 1
+    # comes out at most a few roundings (2^-24 = 6e-8 each) above 1.
+    assert (np.linalg.norm(patches, axis=-1) <= 1 + 1e-6).all()

@@ -9,7 +9,7 @@ from jaxnormals.datasets.__main__ import main as cli_main
 from jaxnormals.datasets.meshes import add_strays
 from jaxnormals.datasets.scenes import FALLOFF_DISTANCE, compose_room, scan, write_scenes
 from jaxnormals.errors import ConfigError
-from jaxnormals.io import PointCloud, read_pcpnet_cloud, read_shape_list, write_pcpnet_cloud
+from jaxnormals.io import PCPNetShape, read_pcpnet_cloud, read_shape_list, write_pcpnet_cloud
 
 
 @pytest.fixture
@@ -60,7 +60,7 @@ def test_add_strays_appends_far_points_and_keeps_the_evaluated_indices(tmp_path)
     rng = np.random.default_rng(0)
     pts = rng.uniform(-0.5, 0.5, (500, 3)).astype(np.float32)
     nrm = np.tile(np.float32([0, 0, 1]), (500, 1))
-    write_pcpnet_cloud(tmp_path / "d", PointCloud("a100k", pts, nrm, None, np.arange(10)))
+    write_pcpnet_cloud(tmp_path / "d", PCPNetShape("a100k", pts, nrm, None, np.arange(10)))
     (tmp_path / "d" / pcpnet.TEST_ALL_LIST).write_text("a100k\n")
     (tmp_path / "d" / "testset_no_noise.txt").write_text("a100k\n")
     assert cli_main(["strays", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"),

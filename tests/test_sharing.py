@@ -143,14 +143,14 @@ def test_the_command_reports_the_shared_tier(tiny_knn, tmp_path, capsys):
     cloud = tmp_path / "sheet.xyz"
     np.savetxt(cloud, _smooth_sheet(3000))
     assert cli.main(["predict", str(cloud), "-o", str(tmp_path / "out.xyz"), "--ckpt", str(run),
-                     "--fast-variation", "0", "--share-angle", "10", "--no-progress"]) == 0
-    assert "; shared tier on " in capsys.readouterr().out
+                     "--set", "inference.share_angle=10"]) == 0
+    assert ", shared " in capsys.readouterr().out
 
 
 def test_one_progress_bar_counts_every_point_once(tiny_knn, monkeypatch):
     from tqdm.auto import tqdm
 
-    from jaxnormals.inference import clouds
+    from jaxnormals.inference import stages
 
     closed = []
 
@@ -159,7 +159,7 @@ def test_one_progress_bar_counts_every_point_once(tiny_knn, monkeypatch):
             closed.append((self.n, self.total))
             super().close()
 
-    monkeypatch.setattr(clouds, "tqdm", Bar)
+    monkeypatch.setattr(stages, "tqdm", Bar)
     pts = _smooth_sheet(3000)
     rough = pts[:, 0] > 0  # noisy there: the fast path takes the other half
     pts[rough, 2] += 0.02 * np.random.default_rng(3).standard_normal(rough.sum())

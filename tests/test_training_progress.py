@@ -16,7 +16,6 @@ import pytest
 
 from jaxnormals import checkpoints, training
 from jaxnormals import config as config_lib
-from jaxnormals.datasets.builtin import generate_builtin
 from jaxnormals.errors import ConfigError
 from jaxnormals.inference import load_model
 from jaxnormals.sampling import PatchSampler, TrainBatches
@@ -119,21 +118,12 @@ def test_batches_resumed_mid_epoch_are_the_uninterrupted_runs():
             np.testing.assert_array_equal(got.normals, want.normals)
 
 
-@pytest.fixture(scope="module")
-def small_data(tmp_path_factory):
-    full = generate_builtin(tmp_path_factory.mktemp("full"), num_points=2000, num_pidx=100,
-                            progress=False)
-    for name, count in (("trainingset_whitenoise.txt", 4), ("validationset_whitenoise.txt", 1)):
-        names = (full / name).read_text().split()[:count]
-        (full / name).write_text("\n".join(names) + "\n")
-    return full
-
-
 def test_a_stop_after_an_epochs_last_step_validates_on_resume(small_data, tmp_path,
                                                               monkeypatch):
     """SIGTERM during the step that ends epoch 1 saves before the validation (as earlier
     versions did); --resume validates first and ends like the uninterrupted run."""
-    cfg = _config(**{"data.data_dir": small_data, "train.epochs": 2, "train.max_steps": 10})
+    cfg = _config(**{"data.data_dir": small_data, "data.train_list": "train.txt",
+                     "data.val_list": "val.txt", "train.epochs": 2, "train.max_steps": 10})
     schedule = Schedule(8, 10)  # 4 shapes x 32 patches / batch 16
     reference = training.train_and_evaluate(cfg, tmp_path / "ref", progress=False)
     real = training.loop.make_train_step
@@ -165,6 +155,7 @@ def test_a_stop_after_an_epochs_last_step_validates_on_resume(small_data, tmp_pa
                 if "val_rmse" in r]
 
     assert validations(tmp_path / "run") == validations(tmp_path / "ref") == [(1, 8), (1, 10)]
-    np.testing.assert_allclose(summary["best_val_rmse"], reference["best_val_rmse"], rtol=1e-5)
-    chex.assert_trees_all_close(load_model(tmp_path / "run", which="last").variables,
-                                load_model(tmp_path / "ref", which="last").variables, atol=1e-6)
+    # The same program on the same restored bits and batches: the same numbers.
+    assert summary["best_val_rmse"] == reference["best_val_rmse"]
+    chex.assert_trees_all_equal(load_model(tmp_path / "run", which="last").variables,
+                                load_model(tmp_path / "ref", which="last").variables)

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from jaxnormals.datasets import pcpnet
 from jaxnormals.datasets.shapes import TEST_SHAPES, TRAIN_SHAPES, VALIDATION_SHAPES, sample_shape
 from jaxnormals.errors import ConfigError
-from jaxnormals.io import PointCloud, write_pcpnet_cloud, write_shape_list
+from jaxnormals.io import PCPNetShape, write_pcpnet_cloud, write_shape_list
 
 #: Name of the completion marker written last into a finished dataset folder.
 MARKER = ".jaxnormals-dataset.json"
@@ -97,7 +97,7 @@ def write_variants(out: Path, base: str, draw: Draw, rng: np.random.Generator, *
     for suffix, level in pcpnet.NOISE_LEVELS:
         pts = clean if level == 0 else clean + rng.standard_normal(clean.shape) * level * diag
         names[suffix] = base + suffix
-        write_pcpnet_cloud(out, PointCloud(base + suffix, pts.astype(np.float32),
+        write_pcpnet_cloud(out, PCPNetShape(base + suffix, pts.astype(np.float32),
                                            normals.astype(np.float32), None, pidx))
     if density:
         lo, hi = clean.min(axis=0), clean.max(axis=0)
@@ -115,7 +115,7 @@ def write_variants(out: Path, base: str, draw: Draw, rng: np.random.Generator, *
             pts, nrm = _subsample_by(normalised, rng, num_points, prob, GRADIENT_OVERSAMPLE)
             idx = np.sort(rng.choice(num_points, size=m, replace=False))
             names[suffix] = base + suffix
-            write_pcpnet_cloud(out, PointCloud(base + suffix, pts.astype(np.float32),
+            write_pcpnet_cloud(out, PCPNetShape(base + suffix, pts.astype(np.float32),
                                                nrm.astype(np.float32), None, idx))
     return names
 

@@ -21,7 +21,7 @@ from jaxnormals.datasets.builtin import write_lists, write_marker, write_variant
 from jaxnormals.datasets.merge import list_files
 from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.io import (
-    PointCloud,
+    PCPNetShape,
     read_pcpnet_cloud,
     read_shape_list,
     write_pcpnet_cloud,
@@ -208,7 +208,7 @@ def add_strays(source: str | os.PathLike, out_dir: str | os.PathLike, *, count: 
         far = (lo + hi) / 2 + direction * rng.uniform(2, 5, (count, 1)) * np.linalg.norm(hi - lo)
         normals = None if cloud.normals is None else np.concatenate(
             [cloud.normals, np.tile(np.float32([0, 0, 1]), (count, 1))])
-        write_pcpnet_cloud(out, PointCloud(name, np.concatenate([pts, far]).astype(np.float32),
+        write_pcpnet_cloud(out, PCPNetShape(name, np.concatenate([pts, far]).astype(np.float32),
                                            normals, None, cloud.pidx))
     for lst in list_files():
         if (source / lst).is_file():

@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 
 from jaxnormals.errors import InputError
-from jaxnormals.io import PointCloud, read_pcpnet_cloud, read_shape_list
+from jaxnormals.io import PCPNetShape, read_pcpnet_cloud, read_shape_list
 
 TRAINING_LIST = "trainingset_whitenoise.txt"
 VALIDATION_LIST = "validationset_whitenoise.txt"
@@ -51,7 +51,7 @@ def size_tag(num_points: int) -> str:
 
 
 def load_split(folder: str | os.PathLike, list_file: str, *, require_normals: bool = True,
-               cache: bool = True) -> list[PointCloud]:
+               cache: bool = True) -> list[PCPNetShape]:
     """Loads every cloud named in one list file of a PCPNet-layout folder.
 
     Args:

@@ -26,7 +26,7 @@ from jaxnormals.datasets import pcpnet
 from jaxnormals.datasets.builtin import write_marker
 from jaxnormals.datasets.meshes import load_mesh
 from jaxnormals.errors import ConfigError
-from jaxnormals.io import PointCloud, write_pcpnet_cloud, write_shape_list
+from jaxnormals.io import PCPNetShape, write_pcpnet_cloud, write_shape_list
 
 #: Noise sigmas of the scene variants, metres (the benchmark's levels x 1 m).
 NOISE_REFERENCE_LENGTH = 1.0
@@ -151,7 +151,7 @@ def write_scenes(mesh_paths: Sequence[str | Path], out_dir: str | Path, *, split
             sigma = level * NOISE_REFERENCE_LENGTH
             pts = clean + rng.standard_normal(clean.shape) * sigma if sigma else clean
             name = f"{split}room{i}_{tag}{suffix}"
-            write_pcpnet_cloud(out, PointCloud(name, pts.astype(np.float32),
+            write_pcpnet_cloud(out, PCPNetShape(name, pts.astype(np.float32),
                                                normals.astype(np.float32), None, pidx))
             names[suffix].append(name)
     every = [n for suffix, _ in pcpnet.NOISE_LEVELS for n in names[suffix]]

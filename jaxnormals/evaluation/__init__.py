@@ -1,8 +1,10 @@
 """Evaluation: predict normals on a PCPNet-layout test set, score, tabulate, plot.
 
 A *method* is anything that maps a test cloud and its evaluated points to normals: a trained
-model (:func:`model_method`) or a classical baseline at a fixed neighbourhood size
-(:func:`baseline_method`). :func:`evaluate_methods` runs every method on every cloud of a
+model (:func:`model_method`), a classical baseline at a fixed neighbourhood size
+(:func:`baseline_method`), or normals another tool computed, read from a folder of
+``<cloud>.normals`` files (:func:`normals_folder_method`), so that any method's predictions
+are scored on one table. :func:`evaluate_methods` runs every method on every cloud of a
 test list, at the cloud's ``.pidx`` points (or all points), and writes into ``out_dir``:
 
     per_cloud/<method>/<cloud>.*        predictions and records (:mod:`.records`)
@@ -21,8 +23,8 @@ points; each is reported at the k that minimises its Average (:func:`best_k_base
 
 The modules, by job:
 
-    methods    Method, MethodOutput, EvalCloud (shared cKDTree, kNN cache), the model and
-               baseline methods
+    methods    Method, MethodOutput, EvalCloud (shared cKDTree, kNN cache), the model,
+               baseline and stored-normals methods
     records    the per-cloud files: predict, score, save one (method, cloud); resume
     reports    category tables from records; results.json/.md, details.json, index.md
     pictures   which clouds and patches to draw (the drawing is jaxnormals.plots)
@@ -35,7 +37,9 @@ from jaxnormals.evaluation.methods import (
     Method,
     MethodOutput,
     baseline_method,
+    check_normals_folder,
     model_method,
+    normals_folder_method,
     slugify,
 )
 from jaxnormals.evaluation.pipeline import FALLBACK_K, evaluate_methods
@@ -59,10 +63,12 @@ __all__ = [
     "MethodOutput",
     "baseline_method",
     "best_k_baseline",
+    "check_normals_folder",
     "evaluate_methods",
     "format_table",
     "markdown_table",
     "model_method",
+    "normals_folder_method",
     "read_categories",
     "results_json",
     "slugify",

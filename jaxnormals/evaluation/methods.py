@@ -1,4 +1,5 @@
-"""Evaluation methods: a trained model or a classical baseline, and the cloud they run on.
+"""Evaluation methods: a trained model, a classical baseline, or normals computed elsewhere
+(a folder of ``.normals`` files), and the cloud they run on.
 
 A *method* maps a test cloud (an :class:`EvalCloud`: the cloud, its evaluated points and a
 shared cKDTree with a kNN cache) to a :class:`MethodOutput` at those points.
@@ -8,17 +9,20 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import os
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from jaxnormals import baselines
-from jaxnormals.errors import ConfigError
-from jaxnormals.io import PointCloud
+from jaxnormals.errors import ConfigError, InputError
+from jaxnormals.io import PCPNetShape
+from jaxnormals.io.table import parse_table
 
 __all__ = [
     "BASELINE_KINDS",
@@ -26,7 +30,9 @@ __all__ = [
     "Method",
     "MethodOutput",
     "baseline_method",
+    "check_normals_folder",
     "model_method",
+    "normals_folder_method",
     "slugify",
 ]
 
@@ -61,11 +67,11 @@ class EvalCloud:
     """One test cloud with its evaluated point indices and a lazily built, shared cKDTree.
 
     Args:
-      cloud: the PointCloud (points (N, 3) float32, normals (N, 3) | None).
+      cloud: the PCPNetShape (points (N, 3) float32, normals (N, 3) | None).
       query_indices: (M,) int64 indices of the evaluated points.
     """
 
-    def __init__(self, cloud: PointCloud, query_indices: np.ndarray):
+    def __init__(self, cloud: PCPNetShape, query_indices: np.ndarray):
         self.cloud = cloud
         self.query_indices = np.asarray(query_indices, dtype=np.int64)
 
@@ -163,6 +169,102 @@ def baseline_method(kind: str, *, k: int, order: int = 2, workers: int = -1) -> 
 
     fp = {"baseline": kind, "k": k} | ({"order": order} if kind == "jet" else {})
     return Method(name=f"{BASELINE_KINDS[kind]} (k={k})", predict=predict, fingerprint=fp)
+
+
+def normals_folder_method(folder: str | os.PathLike, *, name: str) -> Method:
+    """Normals computed elsewhere, read from a folder of PCPNet prediction files.
+
+    ``<folder>/<cloud>.normals`` holds one "nx ny nz" line per point of the cloud (N rows,
+    as PCPNet's data and most tools write them) or one per ``.pidx`` point, in ``.pidx``
+    order (as PCPNet's own evaluation writes them); the row count decides which. A file with
+    N rows is read as one per point even when N equals the ``.pidx`` count. Signs are
+    ignored (the error is unoriented) and rows need not be unit length.
+
+    Args:
+      folder: the folder of ``.normals`` files.
+      name: display name (the table column), e.g. ``"DISE (k=64)"``.
+
+    Returns:
+      Method whose fingerprint names the folder and the size and modification time of every
+      ``.normals`` file in it, so resumed records follow a change of the files.
+
+    Raises:
+      ConfigError: `folder` is not a folder, or `name` is empty.
+      InputError (from ``predict``): a cloud's file is missing, malformed, has a row count
+        other than N or the ``.pidx`` count, or a non-finite or zero row (naming the line).
+    """
+    folder = Path(folder)
+    if not name.strip():
+        raise ConfigError("a normals folder needs a non-empty name")
+    if not folder.is_dir():
+        raise ConfigError(f"normals folder {folder} does not exist (or is not a folder)")
+
+    def predict(ec: EvalCloud) -> MethodOutput:
+        return MethodOutput(normals=read_stored_normals(folder, ec, method=name))
+
+    h = hashlib.sha1()
+    for f in sorted(folder.glob("*.normals")):
+        st = f.stat()
+        h.update(f"{f.name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    fp = {"normals_folder": os.path.abspath(folder), "files": h.hexdigest()}
+    return Method(name=name, predict=predict, fingerprint=fp)
+
+
+def check_normals_folder(folder: str | os.PathLike, names: Iterable[str], *,
+                         method: str) -> None:
+    """Raises InputError naming the first of `names` with no ``<folder>/<name>.normals``.
+
+    The cheap check before any work; row counts are checked per cloud when it is read.
+    """
+    folder = Path(folder)
+    names = list(names)
+    missing = [n for n in names if not (folder / f"{n}.normals").is_file()]
+    if missing:
+        more = f" ({len(missing)} of {len(names)} listed shapes have none)" \
+            if len(missing) > 1 else ""
+        raise InputError(f"file not found: {method!r} has no normals for the listed shape "
+                         f"{missing[0]!r}{more}", path=folder / f"{missing[0]}.normals")
+
+
+def read_stored_normals(folder: Path, ec: EvalCloud, *, method: str) -> np.ndarray:
+    """(M, 3) float64 normals of `ec`'s evaluated points from ``<folder>/<cloud>.normals``.
+
+    Args:
+      folder: the folder of ``.normals`` files.
+      ec: the cloud (N points, optional ``.pidx`` of P points) and its M evaluated points.
+      method: the method's name, for messages.
+
+    Raises:
+      InputError: see :func:`normals_folder_method`.
+    """
+    cloud = ec.cloud
+    path = folder / f"{cloud.name}.normals"
+    if not path.is_file():
+        raise InputError(f"file not found: {method!r} has no normals for shape "
+                         f"{cloud.name!r}", path=path)
+    table = parse_table(path, (3,), what="normal components")
+    bad = ~np.isfinite(table.values).all(axis=1)
+    if bad.any():
+        raise InputError("NaN or infinite normal", path=path,
+                         line=int(table.lines[np.argmax(bad)]))
+    bad = np.linalg.norm(table.values, axis=1) <= 1e-12
+    if bad.any():
+        raise InputError("zero-length normal", path=path, line=int(table.lines[np.argmax(bad)]))
+    rows = table.values.shape[0]
+    n = cloud.points.shape[0]
+    pidx = cloud.pidx
+    if rows == n:
+        return table.values[ec.query_indices]
+    if pidx is not None and rows == pidx.size:
+        if not np.array_equal(ec.query_indices, pidx):
+            raise InputError(f"{rows} rows, one per .pidx point of {cloud.name!r}, but all "
+                             f"its {n} points are evaluated: give one row per point (or "
+                             "evaluate the .pidx points only)", path=path)
+        return table.values
+    want = f"{n} (one per point of {cloud.name}.xyz)"
+    if pidx is not None:
+        want += f" or {pidx.size} (one per point of {cloud.name}.pidx)"
+    raise InputError(f"expected {want} rows, found {rows}", path=path)
 
 
 def model_method(model: Any, *, name: str | None = None, source: str | os.PathLike | None = None,

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from jaxnormals.evaluation.methods import EvalCloud, Method
 from jaxnormals.evaluation.records import record_path
-from jaxnormals.io import PointCloud, read_pcpnet_cloud
+from jaxnormals.io import PCPNetShape, read_pcpnet_cloud
 
 #: Patches drawn per plane-classification picture.
 PLANE_PLOT_PATCHES = 3
@@ -56,7 +56,7 @@ def make_plots(out: Path, data_dir: Path, methods: Sequence[Method],
     jobs = [(m, cat, c) for m in methods
             for cat, c in _plot_clouds(categories, per_cloud[m.name], all_clouds)]
     pictures: dict[str, list[tuple[str, str]]] = {m.name: [] for m in methods}
-    clouds: dict[str, PointCloud] = {}
+    clouds: dict[str, PCPNetShape] = {}
     for m, cat, c in tqdm(jobs, desc="plots", unit="cloud", disable=not progress,
                           file=sys.stderr, dynamic_ncols=True):
         if c not in clouds:

@@ -26,7 +26,7 @@ import numpy as np
 from jaxnormals import metrics
 from jaxnormals.errors import InputError
 from jaxnormals.evaluation.methods import EvalCloud, Method
-from jaxnormals.io import PointCloud, atomic_write, read_pcpnet_cloud
+from jaxnormals.io import PCPNetShape, atomic_write, read_pcpnet_cloud
 
 #: Version of the per-cloud files; bump when their meaning changes.
 FORMAT = 1
@@ -93,14 +93,14 @@ def run_one(out_dir: Path, method: Method, ec: EvalCloud,
     return rec
 
 
-def query_for(cloud: PointCloud, all_points: bool) -> np.ndarray:
+def query_for(cloud: PCPNetShape, all_points: bool) -> np.ndarray:
     """(M,) int64 evaluated indices: the cloud's .pidx, or every point."""
     if all_points or cloud.pidx is None:
         return np.arange(cloud.points.shape[0], dtype=np.int64)
     return np.asarray(cloud.pidx, dtype=np.int64)
 
 
-def read_cloud(data_dir: Path, list_path: Path, name: str) -> PointCloud:
+def read_cloud(data_dir: Path, list_path: Path, name: str) -> PCPNetShape:
     """Reads a listed cloud; an error names the list that listed it."""
     try:
         return read_pcpnet_cloud(data_dir, name)

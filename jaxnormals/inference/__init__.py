@@ -1,34 +1,25 @@
-"""The inference layer: a model and everything done with it (one package, three modules).
+"""The inference layer: a model and everything done with it.
 
     model = load_model("runs/cpu-0.05")              # a run folder or an exported model
     model = resolve_model(None)                       # the shipped weights
-    pred = predict(model, points, query_indices)      # a Prediction: named per-point outputs
-    pred.normals                                      # (M, 3) unit, unoriented
+    result = cloud_normals(model, points, PredictOptions(preset="exact"))
+    result.normals, result.sources                    # (N, 3) unoriented; (N,) where from
+    pred = run_network(model, points, query_indices)  # the network alone: a Prediction
     sampler = model.sampler(points, normals)          # the model's patches of a cloud
 
-Models: `load_model`, `load_default_model`, `resolve_model`, `export_model`, `random_model`,
-`average_models` (a weight average) and `at_radii` (the same networks at other radii).
-`Model.sampler` is the model's `PatchSampler` (`PatchSampler.for_model`, which training
-calls before there is a model, is the one place a sampler is built from a config).
-`predict` is the one prediction loop of the package: evaluation, training's validation and
-the command all call it; `predict_normals` is its checked, chunked form for whole clouds
-(neighbourhood overrides, the fast path) that returns the normals only.
+Three names, three levels: `cloud_normals` is the whole-cloud prediction (the stages: flat
+PCA, the shared tier, the network; checks, neighbourhood, summary); `run_network` is the
+batched network loop it calls (evaluation and training's validation call it directly;
+`predict` is its older name); the file command is `jaxnormals.predict.write_normals`.
 
     models       Model and its life: load, export, the shipped weights, averages, radii
-    prediction   Prediction, block_batches, predict (the network over patches, by blocks)
-    clouds       predict_normals (whole clouds: checks, overrides, fast path, chunks),
-                 the fast path's tiers (fast_path_tiers, classical_tiers) and
-                 neighbourhood_summary
+    prediction   Prediction, block_batches, run_network (the network over patches, by blocks)
+    stages       cloud_normals and its stages, neighbourhood_summary, the source names
     sharing      the shared tier: the network at anchors, their agreeing mean between
+    clouds       predict_normals, the older keyword form of cloud_normals
 """
 
-from jaxnormals.inference.clouds import (
-    MIN_PATCH_POINTS,
-    classical_tiers,
-    fast_path_tiers,
-    neighbourhood_summary,
-    predict_normals,
-)
+from jaxnormals.inference.clouds import classical_tiers, fast_path_tiers, predict_normals
 from jaxnormals.inference.models import (
     DEFAULT_MODEL,
     Model,
@@ -53,6 +44,14 @@ from jaxnormals.inference.prediction import (
     fast_bf16,
     inference_chunk,
     predict,
+    run_network,
+)
+from jaxnormals.inference.stages import (
+    MIN_PATCH_POINTS,
+    SOURCE_NAMES,
+    CloudNormals,
+    cloud_normals,
+    neighbourhood_summary,
 )
 
 __all__ = [
@@ -63,12 +62,15 @@ __all__ = [
     "FALLBACK_NEIGHBOURS",
     "INFERENCE_CHUNK",
     "MIN_PATCH_POINTS",
+    "SOURCE_NAMES",
+    "CloudNormals",
     "Model",
     "Prediction",
     "at_radii",
     "average_models",
     "block_batches",
     "classical_tiers",
+    "cloud_normals",
     "compute_dtype",
     "default_model_path",
     "export_model",
@@ -82,4 +84,5 @@ __all__ = [
     "predict_normals",
     "random_model",
     "resolve_model",
+    "run_network",
 ]

@@ -1,4 +1,6 @@
-"""The one prediction loop: a model, a cloud and query points in, a `Prediction` out.
+"""The batched network loop, `run_network`: a model, a cloud and query points in, a
+`Prediction` out (the network at every query point; `stages.cloud_normals` is the
+whole-cloud prediction around it). `predict` is its older name.
 
 Reproducibility: the query is cut into blocks of ``BLOCK`` consecutive positions and block
 ``b`` draws its random patch subsets from ``np.random.default_rng([seed, b])``, so the result
@@ -28,17 +30,17 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from jaxnormals import baselines, nets
-from jaxnormals.checks import check_indices, check_int, check_patch_overrides
+from jaxnormals.checks import check_indices, check_int
+from jaxnormals.config import INFERENCE_DTYPES
 from jaxnormals.errors import InputError
 from jaxnormals.inference.models import Model
+from jaxnormals.options import DEFAULT_BATCH_SIZE
 from jaxnormals.sampling import PatchSampler, prefetch, tree_order
 
 # Query positions per random-number block: block b of a query (positions 128 b ... 128 b
 # + 127) draws its patch subsets from ``np.random.default_rng([seed, b])``.
 BLOCK = 128
-# Patches per network call (sampled together by the background thread) ...
-DEFAULT_BATCH_SIZE = 64
-# ... and per chunk inside the call (nets.apply's chunk_size) for wide networks only: their
+# Patches per chunk inside a network call (nets.apply's chunk_size) for wide networks only: their
 # (batch, K, width) activations overflow the cache, narrow ones fit it and run slower in
 # chunks (the figures: bench/README.md, "Figures behind constants").
 INFERENCE_CHUNK = 8
@@ -94,10 +96,10 @@ def _cpu_flags() -> str:
 def compute_dtype(model: Model, dtype: str | None = None) -> str:
     """The network's compute dtype for prediction: `dtype` or the model's
     ``inference.dtype`` ("model": its ``model.dtype``; "auto": bfloat16 when `fast_bf16`,
-    else float32). On the shipped model bfloat16 is 1.6x faster on this project's AMX CPU,
-    its validation mean 0.04% from float32's (bench/README.md)."""
+    else float32; bench/README.md has the measurements behind it)."""
     requested = model.config.inference.dtype if dtype is None else dtype
-    check_patch_overrides(dtype=requested)
+    if requested not in INFERENCE_DTYPES:
+        raise InputError(f"dtype must be one of {INFERENCE_DTYPES}, got {requested!r}")
     if requested == "model":
         return model.config.model.dtype
     if requested == "auto":
@@ -169,7 +171,7 @@ def block_batches(sampler: PatchSampler, query: np.ndarray, *, batch_size: int, 
     for i, offset in enumerate(range(0, query.size, BLOCK)):
         # knn patches draw from (salt, centre) alone (sampling.point_keys): one generator
         # state for every block makes a point's patch depend on (seed, point) only.
-        rng = np.random.default_rng(seed if sampler.neighbours is not None
+        rng = np.random.default_rng(seed if sampler.neighbourhood == "knn"
                                     else [seed, block_start + i])
         centres = query[offset:offset + BLOCK]
         if with_labels:
@@ -192,7 +194,7 @@ def block_batches(sampler: PatchSampler, query: np.ndarray, *, batch_size: int, 
         yield held, patches, labels
 
 
-def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None = None, *,
+def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | None = None, *,
             normals: np.ndarray | None = None, batch_size: int = DEFAULT_BATCH_SIZE,
             seed: int = 0, keep_patches: bool = False, progress: bool | tqdm = False,
             name: str | None = None, block_start: int = 0,
@@ -201,7 +203,7 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
             ) -> Prediction:
     """Predicts normals at `query_indices` of a cloud (all points when None).
 
-    The one prediction loop of the package: patches are cut block by block (see
+    The one network loop of the package: patches are cut block by block (see
     `block_batches`: results depend on `seed` and the query order only, not on
     `batch_size`) by a background sampler thread while the network runs; the last batch
     is padded so the network compiles once.
@@ -257,7 +259,7 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
     # spatial order (faster neighbour queries and gathers, `tree_order`), then put the rows
     # back in query order.
     order = tree_order(sampler.tree, query, rank=sampler.leaf_rank) \
-        if sampler.neighbours is not None else None
+        if sampler.neighbourhood == "knn" else None
     batches = block_batches(sampler, query if order is None else query[order],
                             batch_size=batch_size, seed=seed, block_start=block_start,
                             with_labels=with_plane)
@@ -292,3 +294,7 @@ def predict(model: Model, points: np.ndarray, query_indices: np.ndarray | None =
     return pred.replace(normals=pred.normals.astype(np.float32),
                         scale_weights=pred.scale_weights.astype(np.float32),
                         selected_scale=pred.selected_scale.astype(np.int32))
+
+
+# The older name of `run_network` (evaluation, training's validation and users call it).
+predict = run_network

@@ -29,9 +29,9 @@ from scipy.spatial import cKDTree
 from jaxnormals.errors import InputError
 from jaxnormals.sampling import tree_order
 
-# Points per piece of the tier (one cKDTree query, one agreement test, two network calls).
-# On the noisy 1M-point bunny 16,384 and 65,536 ran alike (96.5 / 100.8 s against
-# 95.4 / 89.3 s) at a lower peak (1,091 / 982 MB against 1,151 / 1,273 MB).
+# Points per piece of the tier (one cKDTree query, one agreement test, two network calls):
+# as fast as larger pieces, at a lower peak memory (the figures: bench/README.md, "Figures
+# behind constants").
 SHARE_PIECE = 16_384
 
 

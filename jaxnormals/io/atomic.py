@@ -29,7 +29,9 @@ def atomic_write(path: str | os.PathLike, data: bytes, *, make_parents: bool = F
 
     Readers never see a half-written file, and an error or an interrupt (even during
     os.replace) leaves no temporary file behind. A missing parent folder is an error
-    unless `make_parents`. An OSError becomes an InputError naming the file.
+    unless `make_parents`. An OSError becomes an InputError naming the file. The file gets
+    the permissions a plain ``open(path, "wb")`` would give it: an existing file's mode, or
+    0o666 less the process umask (mkstemp's own 0o600 would hide outputs from other users).
     """
     path = Path(path)
     tmp = None
@@ -39,6 +41,7 @@ def atomic_write(path: str | os.PathLike, data: bytes, *, make_parents: bool = F
         fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, _mode_for(path))
         os.replace(tmp, path)
         tmp = None
     except OSError as exc:
@@ -47,3 +50,22 @@ def atomic_write(path: str | os.PathLike, data: bytes, *, make_parents: bool = F
         if tmp is not None:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
+
+
+def _umask() -> int:
+    """The process umask, read without changing it where Linux allows (os.umask sets it)."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _mode_for(path: Path) -> int:
+    """The permission bits `path` keeps (it exists) or gets (a new file)."""
+    try:
+        return path.stat().st_mode & 0o7777
+    except OSError:
+        return 0o666 & ~_umask()

@@ -26,8 +26,9 @@ import numpy as np
 from jaxnormals.errors import InputError
 from jaxnormals.io.checks import NOT_REPRESENTABLE, representable, unit
 
-__all__ = ["UNIT_TOLERANCE", "Cloud", "Columns", "assign_columns", "check_column_names",
-           "cloud_from_table", "normal_triplet", "ordered_columns", "where"]
+__all__ = ["NORMALS_MODES", "UNIT_TOLERANCE", "Cloud", "Columns", "assign_columns",
+           "check_column_names", "check_normals_mode", "cloud_from_table", "component_name",
+           "flat_fields", "normal_triplet", "ordered_columns", "where"]
 
 # |length - 1| allowed for unnamed columns to count as normals (normals written with two
 # decimals are this close; colours, intensities and most other triplets are not, row by row).
@@ -37,6 +38,10 @@ _COORDS = ("x", "y", "z")
 _NORMAL_TRIPLETS = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"),
                     ("normalx", "normaly", "normalz"))
 DEFAULT_NORMAL_NAMES = ("nx", "ny", "nz")
+# What a reader does with the normals a file holds: "keep" checks them (a NaN or zero-length
+# normal is an error naming its column and row); "replace" reads them for the layout only (the
+# caller puts new normals there), so any value is accepted and `Cloud.normals` is None.
+NORMALS_MODES = ("keep", "replace")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,9 +54,16 @@ class Cloud:
         and E57 (a 1e6 offset keeps every digit), the stored dtype for PLY and NPY.
       normals: (N, 3) float32 unit normals, or None when the file has none.
       fields: every other per-point value, name -> (N,) array in its stored dtype, in file
-        order (colours, intensity, classification, unnamed text columns ``col4`` ...).
+        order (colours, intensity, classification, unnamed text columns ``col4`` ...), or
+        (N, k) for a multi-element value (a LAS extra-bytes array, a PCD field of COUNT k);
+        formats with scalar columns only write its components as ``name[0]`` ... (see
+        `flat_fields`).
       layout: what the writer of the same format needs to give the file back (None for a
         cloud built in memory); not compared, not shown.
+      sensors: (S, 3) float64 sensor positions in the cloud's own coordinates (E57 scan
+        poses, a PCD VIEWPOINT), or None when the file records none.
+      sensor_index: (N,) int32 index into `sensors` of each point's sensor, or None when
+        every point belongs to ``sensors[0]``.
     """
 
     name: str
@@ -59,6 +71,8 @@ class Cloud:
     normals: np.ndarray | None = None
     fields: Mapping[str, np.ndarray] = dataclasses.field(default_factory=dict)
     layout: Any = dataclasses.field(default=None, repr=False, compare=False)
+    sensors: np.ndarray | None = None
+    sensor_index: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,8 +155,41 @@ def assign_columns(values: np.ndarray, names: Sequence[str] | None) -> Columns:
     return Columns(tuple(made_up), (0, 1, 2), normals, False)
 
 
+def check_normals_mode(normals: str) -> str:
+    """`normals` if it is one of `NORMALS_MODES`, else an InputError listing them."""
+    if normals not in NORMALS_MODES:
+        raise InputError(f"normals={normals!r}: expected one of {', '.join(NORMALS_MODES)}")
+    return normals
+
+
+def _check_normals(path: Path, nrm: np.ndarray, names: Sequence[str],
+                   lines: np.ndarray | None) -> None:
+    """Raises an InputError naming the column and row of the first NaN/inf or zero normal.
+
+    Args:
+      nrm: (N, 3) float64 normals as read; names: their three column names.
+    """
+    finite = np.abs(nrm) <= np.finfo(np.float64).max
+    with np.errstate(invalid="ignore", over="ignore"):
+        length = np.linalg.norm(np.where(finite, nrm, 0.0), axis=1)
+    bad = np.flatnonzero(~(finite.all(axis=1) & (length > 1e-12)))
+    if not bad.size:
+        return
+    row = int(bad[0])
+    at = f"row {row} (0-based)" if lines is None else f"row {row} (0-based, line {lines[row]})"
+    if not finite[row].all():
+        c = int(np.flatnonzero(~finite[row])[0])
+        problem = f"NaN or infinite normal: column {names[c]!r} is {nrm[row, c]} at {at}"
+    else:
+        problem = f"zero-length normal ({', '.join(names)}) at {at}"
+    raise InputError(problem + "; normals read to be kept must be finite and non-zero "
+                     "(a prediction replaces them and accepts any value)", path=path,
+                     **where(lines, row))
+
+
 def cloud_from_table(path: Path, values: np.ndarray, lines: np.ndarray | None,
-                     columns: Columns, *, dtype: np.dtype, layout: Any) -> Cloud:
+                     columns: Columns, *, dtype: np.dtype, layout: Any,
+                     normals: str = "keep") -> Cloud:
     """A Cloud from a table whose columns `columns` describes; errors name `path`.
 
     Args:
@@ -153,32 +200,46 @@ def cloud_from_table(path: Path, values: np.ndarray, lines: np.ndarray | None,
       columns: the columns' meaning.
       dtype: the dtype of the returned points and fields.
       layout: the writer's layout.
+      normals: ``"keep"``: the normal columns are checked and returned as unit float32;
+        ``"replace"``: they are not checked and the cloud's normals are None (see
+        `NORMALS_MODES`).
     Raises:
-      InputError: a coordinate that is NaN/inf or beyond float32's range; a named normal
-        that is NaN/inf or of zero length.
+      InputError: a coordinate that is NaN/inf or beyond float32's range; with ``"keep"``, a
+        normal that is NaN/inf or of zero length (naming its column and row).
     """
     pts = values[:, list(columns.xyz)]
     bad = np.flatnonzero(~representable(pts))
     if bad.size:
         raise InputError(NOT_REPRESENTABLE + _row_note(lines, int(bad[0])), path=path,
                          **where(lines, int(bad[0])))
-    normals = None
-    if columns.normals is not None:
+    nrm_out = None
+    if columns.normals is not None and check_normals_mode(normals) == "keep":
         nrm = values[:, list(columns.normals)]
-        with np.errstate(invalid="ignore", over="ignore"):
-            length = np.linalg.norm(nrm, axis=1)
-        bad = np.flatnonzero(~(np.isfinite(length) & (length > 1e-12)))
-        if bad.size:
-            row = int(bad[0])
-            problem = "zero-length normal" if np.isfinite(length[row]) else NOT_REPRESENTABLE
-            raise InputError(problem + _row_note(lines, row), path=path, **where(lines, row))
-        normals = unit(nrm)
+        _check_normals(path, nrm, [columns.names[c] for c in columns.normals], lines)
+        # Selecting columns gives Fortran order; C order keeps every later row gather cheap.
+        nrm_out = np.ascontiguousarray(unit(nrm))
     used = set(columns.xyz) | set(columns.normals or ())
     fields = {columns.names[c]: values[:, c].astype(dtype) for c in range(values.shape[1])
               if c not in used}
-    # Selecting columns gives Fortran order; C order keeps every later row gather cheap.
-    normals = None if normals is None else np.ascontiguousarray(normals)
-    return Cloud(path.stem, pts.astype(dtype, order="C"), normals, fields, layout)
+    return Cloud(path.stem, pts.astype(dtype, order="C"), nrm_out, fields, layout)
+
+
+def component_name(name: str, index: int) -> str:
+    """The scalar column name of component `index` of a multi-element field: ``name[i]``."""
+    return f"{name}[{index}]"
+
+
+def flat_fields(fields: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The fields as (N,) columns: an (N, k) field becomes ``name[0]`` ... ``name[k-1]``."""
+    out: dict[str, np.ndarray] = {}
+    for name, values in fields.items():
+        values = np.asarray(values)
+        if values.ndim == 1:
+            out[name] = values
+        else:
+            flat = values.reshape(values.shape[0], -1)
+            out.update((component_name(name, i), flat[:, i]) for i in range(flat.shape[1]))
+    return out
 
 
 def ordered_columns(cloud: Cloud, columns: Columns | None) -> list[tuple[str, np.ndarray]]:
@@ -190,7 +251,7 @@ def ordered_columns(cloud: Cloud, columns: Columns | None) -> list[tuple[str, np
     """
     pts = np.asarray(cloud.points)
     nrm = None if cloud.normals is None else np.asarray(cloud.normals)
-    fields = dict(cloud.fields)
+    fields = flat_fields(cloud.fields)
     out: list[tuple[str, np.ndarray]] = []
     placed_normals = False
     if columns is not None:

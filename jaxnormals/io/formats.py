@@ -1,4 +1,4 @@
-"""Reading and writing user clouds by extension: PLY, text, NPY, LAS/LAZ, E57.
+"""Reading and writing user clouds by extension: PLY, text, NPY, PCD, LAS/LAZ, E57.
 
     cloud = read_cloud("scan.laz")                           # everything the file holds
     save_cloud("out.laz", dataclasses.replace(cloud, normals=normals))   # input + normals
@@ -17,8 +17,9 @@ import numpy as np
 from jaxnormals.errors import InputError
 from jaxnormals.io.atomic import atomic_write
 from jaxnormals.io.checks import check_array
-from jaxnormals.io.cloud import Cloud
+from jaxnormals.io.cloud import Cloud, check_normals_mode
 from jaxnormals.io.npy import npy_bytes, read_npy
+from jaxnormals.io.pcd import PCD_EXTENSIONS, pcd_bytes, read_pcd
 from jaxnormals.io.ply import ply_bytes, read_ply
 from jaxnormals.io.scans import (
     E57_EXTENSIONS,
@@ -33,8 +34,9 @@ from jaxnormals.io.text import TEXT_EXTENSIONS, read_text, text_bytes
 __all__ = ["CLOUD_EXTENSIONS", "COLUMN_EXTENSIONS", "OUTPUT_EXTENSIONS", "check_extension",
            "read_cloud", "save_cloud", "with_normals", "write_cloud"]
 
-CLOUD_EXTENSIONS = (".ply", *TEXT_EXTENSIONS, ".npy", *LAS_EXTENSIONS, *E57_EXTENSIONS)
-OUTPUT_EXTENSIONS = (".ply", *TEXT_EXTENSIONS, ".npy", *LAS_EXTENSIONS)
+CLOUD_EXTENSIONS = (".ply", *TEXT_EXTENSIONS, ".npy", *PCD_EXTENSIONS, *LAS_EXTENSIONS,
+                    *E57_EXTENSIONS)
+OUTPUT_EXTENSIONS = (".ply", *TEXT_EXTENSIONS, ".npy", *PCD_EXTENSIONS, *LAS_EXTENSIONS)
 # The formats whose columns `columns=` / --columns names.
 COLUMN_EXTENSIONS = (*TEXT_EXTENSIONS, ".npy")
 
@@ -58,55 +60,71 @@ def check_extension(path: Path, *, output: bool = False) -> str:
     return ext
 
 
-def read_cloud(path: str | os.PathLike, *, columns: Sequence[str] | None = None) -> Cloud:
+def read_cloud(path: str | os.PathLike, *, columns: Sequence[str] | None = None,
+               normals: str = "keep") -> Cloud:
     """Reads a point cloud file, everything it holds (see `Cloud`).
 
     Formats by extension: ``.ply`` (ASCII or binary), ``.xyz .pts .txt .csv`` (one point per
     line, whitespace, comma or semicolon separated, optional header line, '#' comments),
-    ``.npy`` ((N, C) array), ``.las .laz`` and ``.e57`` (with ``pip install
-    'jaxnormals[las]'``). The columns of text and ``.npy`` files follow
+    ``.npy`` ((N, C) array, or a structured array with named fields), ``.pcd`` (PCL: ASCII,
+    binary, binary_compressed), ``.las .laz`` and ``.e57`` (with ``pip install -e
+    '.[las]'``). The columns of text and ``.npy`` files follow
     `jaxnormals.io.cloud.assign_columns`.
 
     Args:
       path: the file.
       columns: text and ``.npy`` only: the name of every column (``x``, ``y``, ``z``
         required; ``nx ny nz`` mark normals; other names are fields), overriding a header.
+      normals: what the file's normals are read for: ``"keep"`` (they are checked: a NaN,
+        infinite or zero-length normal is an error naming its column and row) or
+        ``"replace"`` (the caller replaces them, e.g. with predicted ones: any value is
+        accepted, the cloud's normals are None and a writer of the same format puts the new
+        normals in their columns).
     Returns:
-      Cloud named by the file stem: points (N, 3) float64 (float32 from a float32 PLY/NPY),
-      normals (N, 3) float32 unit or None, fields, and the layout `save_cloud` reuses.
+      Cloud named by the file stem: points (N, 3) float64 (float32 from a float32
+      PLY/NPY/PCD), normals (N, 3) float32 unit or None, fields, sensors (E57 scan poses, a
+      PCD VIEWPOINT) and the layout `save_cloud` reuses.
     Raises:
       InputError: unknown extension (listing the supported ones), missing optional package,
-        missing/malformed file, NaN/inf coordinates, NaN or zero-length normals, `columns`
-        for another format or of the wrong length.
+        missing/malformed file, NaN/inf coordinates, NaN or zero-length normals to be kept,
+        `columns` for another format or of the wrong length, an unknown `normals`.
     """
     path = Path(path)
+    check_normals_mode(normals)
     ext = check_extension(path)
     if columns is not None and ext not in COLUMN_EXTENSIONS:
         raise InputError(f"column names apply to {', '.join(COLUMN_EXTENSIONS)} files, "
                          f"not {ext}", path=path)
     if ext == ".ply":
-        return read_ply(path)
+        return read_ply(path, normals=normals)
     if ext == ".npy":
-        return read_npy(path, columns=columns)
+        return read_npy(path, columns=columns, normals=normals)
+    if ext in PCD_EXTENSIONS:
+        return read_pcd(path, normals=normals)
     if ext in LAS_EXTENSIONS:
-        return read_las(path)
+        return read_las(path, normals=normals)
     if ext in E57_EXTENSIONS:
         return read_e57(path)
-    return read_text(path, ext, columns=columns)
+    return read_text(path, ext, columns=columns, normals=normals)
 
 
 def save_cloud(path: str | os.PathLike, cloud: Cloud, *, make_parents: bool = False) -> None:
     """Writes a cloud atomically (temporary file in the same folder, then os.replace).
 
     A cloud read from a file of the same format (and as many points) is written as that
-    file plus its normals: every PLY property, element and comment; every text column in
-    its order with the input's delimiter and header; every LAS dimension, VLR and the
-    header. Numbers keep their dtype and every digit (text: ``%r`` for float64, ``%.9g``
-    for float32). Otherwise the format's plain layout: x y z [fields] nx ny nz.
+    file plus its normals: every PLY property, element and comment; every text line's
+    characters (the normal columns appended or replaced; with changed points or fields,
+    every column in its order with the input's delimiter and header); every field of a
+    structured ``.npy`` or a PCD; every LAS dimension, VLR and the header fields a
+    prediction does not change. Numbers keep their dtype and every digit (new text:
+    ``%r`` for float64, ``%.9g`` for float32). Otherwise the format's plain layout: x y z
+    [fields] nx ny nz, an (N, k) field as ``name[0]`` ... where the format has scalar
+    columns only.
 
     Args:
       path: destination; its extension picks the format (its folder must exist).
-      cloud: the cloud; points (N, 3) finite, normals (N, 3) or None, fields (N,) each.
+      cloud: the cloud; points (N, 3) finite, normals (N, 3) or None, fields (N,) or (N, k)
+        each, sensors (S, 3) and sensor_index (N,) or None.
       make_parents: create the missing folders of `path`.
     Raises:
       InputError: unknown extension, bad array shapes/values, LAS/LAZ output of a cloud
@@ -118,14 +136,17 @@ def save_cloud(path: str | os.PathLike, cloud: Cloud, *, make_parents: bool = Fa
     check_array(cloud.normals, (3,), "normals", points.shape[0])
     for name, values in cloud.fields.items():
         values = np.asarray(values)
-        if values.shape != (points.shape[0],):
-            raise InputError(f"field {name!r}: expected shape ({points.shape[0]},), got "
-                             f"{values.shape}", path=path)
+        if values.ndim not in (1, 2) or values.shape[0] != points.shape[0]:
+            raise InputError(f"field {name!r}: expected shape ({points.shape[0]},) or "
+                             f"({points.shape[0]}, k), got {values.shape}", path=path)
+    _check_sensors(cloud, path)
     try:
         if ext == ".ply":
             data = ply_bytes(cloud)
         elif ext == ".npy":
             data = npy_bytes(cloud)
+        elif ext in PCD_EXTENSIONS:
+            data = pcd_bytes(cloud)
         elif ext in LAS_EXTENSIONS:
             data = las_bytes(cloud, ext)
         else:
@@ -149,5 +170,26 @@ def write_cloud(path: str | os.PathLike, points: np.ndarray,
 
 
 def with_normals(cloud: Cloud, normals: np.ndarray) -> Cloud:
-    """`cloud` with its normals replaced by `normals` ((N, 3), stored as float32)."""
+    """`cloud` with its normals replaced by `normals` ((N, 3), stored as float32); every
+    other attribute (fields, layout, sensors, sensor_index) carried along."""
     return dataclasses.replace(cloud, normals=np.asarray(normals, dtype=np.float32))
+
+
+def _check_sensors(cloud: Cloud, path: Path) -> None:
+    """Raises an InputError unless sensors are (S, 3) finite and sensor_index (N,) in
+    [0, S), or None."""
+    if cloud.sensors is None:
+        if cloud.sensor_index is not None:
+            raise InputError("sensor_index without sensors", path=path)
+        return
+    sensors = np.asarray(cloud.sensors)
+    if sensors.ndim != 2 or sensors.shape[1] != 3 or not len(sensors) \
+            or not np.isfinite(sensors).all():
+        raise InputError(f"sensors: expected finite (S, 3) positions, got shape "
+                         f"{sensors.shape}", path=path)
+    if cloud.sensor_index is not None:
+        index = np.asarray(cloud.sensor_index)
+        if index.shape != (len(cloud.points),) or index.dtype.kind not in "iu" \
+                or (index.size and (index.min() < 0 or index.max() >= len(sensors))):
+            raise InputError(f"sensor_index: expected ({len(cloud.points)},) integers in "
+                             f"[0, {len(sensors)})", path=path)

@@ -16,7 +16,7 @@ from jaxnormals.io.atomic import atomic_write, read_bytes
 from jaxnormals.io.checks import NOT_REPRESENTABLE, check_array, representable, unit
 from jaxnormals.io.table import Table, format_rows, parse_table
 
-__all__ = ["PointCloud", "read_pcpnet_cloud", "read_shape_list", "write_pcpnet_cloud",
+__all__ = ["PCPNetShape", "read_pcpnet_cloud", "read_shape_list", "write_pcpnet_cloud",
            "write_shape_list"]
 
 _CACHE_SUFFIX = ".cache.npz"
@@ -24,7 +24,7 @@ _CACHE_VERSION = 1
 
 
 @dataclasses.dataclass(frozen=True)
-class PointCloud:
+class PCPNetShape:
     """One point cloud, as read from disk.
 
     Attributes:
@@ -107,7 +107,7 @@ def _check_normals(path: Path, table: Table) -> None:
 
 
 def read_pcpnet_cloud(folder: str | os.PathLike, name: str, *, cache: bool = True,
-                      require_normals: bool = False) -> PointCloud:
+                      require_normals: bool = False) -> PCPNetShape:
     """Reads one cloud in the PCPNet text layout.
 
     Files: ``<folder>/<name>.xyz`` (N rows "x y z", required), ``<name>.normals`` (N rows),
@@ -123,7 +123,7 @@ def read_pcpnet_cloud(folder: str | os.PathLike, name: str, *, cache: bool = Tru
       require_normals: raise if ``<name>.normals`` is missing.
 
     Returns:
-      PointCloud with points (N, 3) float32, normals (N, 3) float32 unit or None,
+      PCPNetShape with points (N, 3) float32, normals (N, 3) float32 unit or None,
       curvatures (N, 2) float32 or None, pidx (M,) int64 or None.
 
     Raises:
@@ -166,17 +166,17 @@ def read_pcpnet_cloud(folder: str | os.PathLike, name: str, *, cache: bool = Tru
             raise InputError(f"index {int(pidx[bad[0]])} out of range [0, {n}) "
                              f"({xyz.name} has {n} points)", path=pidx_path,
                              line=int(table.lines[bad[0]]))
-    return PointCloud(name=name, points=points, normals=normals, curvatures=curvatures,
+    return PCPNetShape(name=name, points=points, normals=normals, curvatures=curvatures,
                       pidx=pidx)
 
 
-def write_pcpnet_cloud(folder: str | os.PathLike, cloud: PointCloud) -> None:
+def write_pcpnet_cloud(folder: str | os.PathLike, cloud: PCPNetShape) -> None:
     """Writes a cloud in the PCPNet text layout (``.xyz``, and ``.normals``/``.curv``/``.pidx``
     when present) into `folder` (created if needed), each file atomically, '%.6f' precision.
 
     Args:
       folder: destination folder.
-      cloud: PointCloud; points (N, 3), normals (N, 3) or None, curvatures (N, 2) or None,
+      cloud: PCPNetShape; points (N, 3), normals (N, 3) or None, curvatures (N, 2) or None,
         pidx (M,) integers in [0, N) or None.
 
     Raises:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import re
 from pathlib import Path
 from struct import error as struct_error
 
@@ -24,6 +25,7 @@ from jaxnormals.io.cloud import (
     Cloud,
     Columns,
     cloud_from_table,
+    flat_fields,
     normal_triplet,
 )
 
@@ -41,18 +43,39 @@ class PlyLayout:
     ply: plyfile.PlyData
 
 
-def read_ply(path: Path) -> Cloud:
+_HEADER_END = re.compile(rb"^end_header[ \t]*\r?\n", re.MULTILINE)
+_LOOSE_HEADER = re.compile(rb"[ \t]+(?=\r?\n)")
+
+
+def _source(path: Path) -> str | io.BytesIO:
+    """What plyfile reads: the path, or the file with its header lines' trailing spaces and
+    tabs removed (``ply `` with a trailing space, which plyfile refuses), the data untouched."""
+    with open(path, "rb") as f:
+        head = f.read(65536)
+        end = _HEADER_END.search(head)
+        if end is None or not _LOOSE_HEADER.search(head, 0, end.end()):
+            return str(path)
+        rest = f.read()
+    clean = _LOOSE_HEADER.sub(b"", head[:end.end()])
+    return io.BytesIO(clean + head[end.end():] + rest)
+
+
+def read_ply(path: Path, *, normals: str = "keep") -> Cloud:
     """Reads a PLY cloud (see the module docstring).
 
+    Args:
+      path: the file.
+      normals: ``"keep"`` (checked) or ``"replace"`` (read for the layout only; the cloud's
+        normals are None), see `jaxnormals.io.cloud.NORMALS_MODES`.
     Returns:
       Cloud with points in the x/y/z dtype (float32 or float64; integer coordinates become
       float64), float32 unit normals or None, the other scalar vertex properties as fields.
     Raises:
       InputError: malformed file, no vertex element or no vertices, no x/y/z, NaN/inf
-        coordinates (naming the 0-based point), NaN or zero-length normals.
+        coordinates (naming the 0-based point), NaN or zero-length normals to be kept.
     """
     try:
-        ply = plyfile.PlyData.read(str(path))
+        ply = plyfile.PlyData.read(_source(path))
     except FileNotFoundError:
         raise InputError("file not found", path=path) from None
     except (plyfile.PlyParseError, plyfile.PlyHeaderParseError, ValueError, EOFError,
@@ -73,7 +96,8 @@ def read_ply(path: Path) -> Cloud:
     values = np.stack([np.asarray(data[name], dtype=np.float64) for name in roles], axis=1)
     dtype = np.result_type(*(data.dtype[c] for c in ("x", "y", "z")), np.float32)
     columns = Columns(tuple(roles), (0, 1, 2), None if found is None else (3, 4, 5), True)
-    cloud = cloud_from_table(path, values, None, columns, dtype=dtype, layout=PlyLayout(ply))
+    cloud = cloud_from_table(path, values, None, columns, dtype=dtype, layout=PlyLayout(ply),
+                             normals=normals)
     fields = {name: _native(data[name]) for name in scalars if name not in roles}
     return dataclasses.replace(cloud, fields=fields)
 
@@ -121,7 +145,7 @@ def ply_bytes(cloud: Cloud) -> bytes:
     normal_names = DEFAULT_NORMAL_NAMES
     if base is not None and (found := normal_triplet(scalars)) is not None:
         normal_names = tuple(scalars[i] for i in found)
-    values = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], **dict(cloud.fields)}
+    values = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], **flat_fields(cloud.fields)}
     if cloud.normals is not None:
         values.update(zip(normal_names, np.asarray(cloud.normals).T, strict=True))
     known = {p.name for p in props}

@@ -30,7 +30,8 @@ def tokenise(data: bytes) -> tuple[bytes, np.ndarray]:
     """Blanks out '#' comments and counts whitespace-separated tokens on each line.
 
     Vectorised per token, not per byte: a token's line is found by binary search in the
-    newline positions (a 67 MB file: 1.5 s instead of 10 s on a loaded 2-core machine).
+    newline positions (several times faster on large files: bench/README.md, "Figures
+    behind constants").
 
     Returns:
       clean: the bytes with every comment (from '#' to the end of its line) replaced by spaces.

@@ -16,7 +16,9 @@ them when it has fields.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+import hashlib
+import re
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +26,7 @@ import numpy as np
 from jaxnormals.errors import InputError
 from jaxnormals.io.atomic import read_bytes
 from jaxnormals.io.cloud import (
+    DEFAULT_NORMAL_NAMES,
     Cloud,
     Columns,
     assign_columns,
@@ -38,6 +41,7 @@ __all__ = ["TEXT_EXTENSIONS", "TextLayout", "read_text", "text_bytes"]
 TEXT_EXTENSIONS = (".xyz", ".pts", ".txt", ".csv")
 _SEPARATORS = (",", ";")
 _WHAT = "numbers (x y z, then any other columns)"
+_LAST_GAP = re.compile(rb"(\s+)\S+$")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +54,12 @@ class TextLayout:
       header: the file had a header line (the names in `columns`).
       count_line: the file (a ``.pts``) started with its point count.
       comments: the comment lines before the data, without their newline.
+      raw: the file's bytes as read.
+      rows: (N,) 0-based line of each data row in `raw`.
+      header_line: the 0-based line whose names the normal names extend (the header), or
+        None (no header, or a stray first line that --columns overrides).
+      count_index: the 0-based line of a ``.pts`` count, or None.
+      digest: `_digest` of the points and fields as read (unchanged: lines written as read).
     """
 
     columns: Columns
@@ -57,6 +67,21 @@ class TextLayout:
     header: bool
     count_line: bool
     comments: tuple[str, ...]
+    raw: bytes = dataclasses.field(default=b"", repr=False)
+    rows: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    header_line: int | None = None
+    count_index: int | None = None
+    digest: bytes = b""
+
+
+def _digest(points: np.ndarray, fields: Mapping[str, np.ndarray]) -> bytes:
+    """A hash of the coordinates and every field (names, dtypes, values)."""
+    h = hashlib.blake2b(digest_size=20)
+    for name, values in (("", points), *fields.items()):
+        values = np.ascontiguousarray(values)
+        h.update(f"{name}\0{values.dtype.str}{values.shape}\0".encode())
+        h.update(values.tobytes())
+    return h.digest()
 
 
 def _is_number(token: bytes) -> bool:
@@ -101,31 +126,75 @@ def _layout_of(raw: bytes) -> tuple[str, tuple[str, ...]]:
     return " ", tuple(comments)
 
 
-def read_text(path: Path, ext: str, *, columns: Sequence[str] | None = None) -> Cloud:
+def _fill_empty_cells(raw: bytes, delimiter: str) -> bytes:
+    """A delimited file with every empty cell (``1,2,3,,,``) made ``nan``.
+
+    A delimiter that ends every data line (``1,2,3,``), or ends a line one cell longer than
+    the header, closes the row rather than starting an empty cell. Files without an empty
+    cell are returned as they are.
+    """
+    d = re.escape(delimiter.encode())
+    if not re.search(rb"%s[ \t]*(?:%s|\r?$|#)|^[ \t]*%s" % (d, d, d), raw, re.MULTILINE):
+        return raw
+    sep = delimiter.encode()
+    lines = raw.split(b"\n")
+    split = [line.split(b"#", 1) for line in lines]
+    cells = [parts[0].rstrip(b"\r").split(sep) if parts[0].strip() else [] for parts in split]
+    filled = [c for c in cells if c]
+    header = None
+    if filled and not all(_is_number(t) for t in b" ".join(filled[0]).split()):
+        header = len(filled[0])
+        filled = filled[1:]
+    closing = header is None and all(c[-1].strip() == b"" for c in filled if len(c) > 1)
+    out = []
+    for line, parts, row in zip(lines, split, cells, strict=True):
+        if len(row) < 2 or (header is not None and row is cells[0]):
+            out.append(line)
+            continue
+        if row[-1].strip() == b"" and (closing or (header is not None
+                                                   and len(row) == header + 1)):
+            row = row[:-1]
+        cr = b"\r" if parts[0].endswith(b"\r") else b""
+        text = sep.join(c if c.strip() else b"nan" for c in row) + cr
+        out.append(text if len(parts) == 1 else text + b"#" + parts[1])
+    return b"\n".join(out)
+
+
+def read_text(path: Path, ext: str, *, columns: Sequence[str] | None = None,
+              normals: str = "keep") -> Cloud:
     """Reads a text cloud (see the module docstring).
 
     Args:
       path: the file.
       ext: its lower-case extension (``.pts`` allows a count line).
       columns: the name of every column (overrides a header line), or None.
+      normals: ``"keep"`` (checked) or ``"replace"`` (read for the layout only; the cloud's
+        normals are None), see `jaxnormals.io.cloud.NORMALS_MODES`. Empty cells of a
+        delimited file read as NaN.
     Returns:
       Cloud with float64 points and fields, float32 unit normals or None, a TextLayout.
     Raises:
       InputError: naming the file and line: empty file, ragged rows, a token that is not a
         number, fewer than 3 columns, a header or `columns` that names no x/y/z or names a
-        different number of columns, NaN/inf coordinates, NaN or zero-length named normals.
+        different number of columns, NaN/inf coordinates, NaN or zero-length normals to be
+        kept (naming the column and row).
     """
     raw = read_bytes(path)
     delimiter, comments = _layout_of(raw)
-    data = raw.replace(delimiter.encode(), b" ") if delimiter in _SEPARATORS else raw
+    data = raw
+    if delimiter in _SEPARATORS:
+        data = _fill_empty_cells(raw, delimiter).replace(delimiter.encode(), b" ")
     data, counts = tokenise(data)
     rows = np.flatnonzero(counts)
     count_line = False
+    count_index = None
     if ext == ".pts" and rows.size > 1 and counts[rows[0]] == 1:
-        data, counts = _blank(data, counts, int(rows[0]))  # the point count
+        count_index = int(rows[0])
+        data, counts = _blank(data, counts, count_index)  # the point count
         rows, count_line = rows[1:], True
     names = None if columns is None else check_column_names(columns, path=path)
     header = False
+    header_line = None
     if rows.size:
         first = int(rows[0])
         tokens = _line(data, first).split()
@@ -134,6 +203,8 @@ def read_text(path: Path, ext: str, *, columns: Sequence[str] | None = None) -> 
             found = tuple(t.decode("utf-8", errors="replace") for t in tokens)
             if names is None:
                 names = check_column_names(found, path=path, source=f"header line {first + 1}")
+            if len(found) == len(names):  # a header (else a stray line --columns overrides)
+                header_line = first
             data, counts = _blank(data, counts, first)
             rows = rows[1:]
     if names is not None and rows.size and counts[rows[0]] != len(names):
@@ -142,14 +213,108 @@ def read_text(path: Path, ext: str, *, columns: Sequence[str] | None = None) -> 
                          f"{int(counts[rows[0]])}", path=path, line=int(rows[0]) + 1)
     table = table_from_tokens(path, data, counts, None, min_columns=3, what=_WHAT)
     meaning = assign_columns(table.values, names)
-    layout = TextLayout(meaning, delimiter, header, count_line, comments)
-    return cloud_from_table(path, table.values, table.lines, meaning,
-                            dtype=np.dtype(np.float64), layout=layout)
+    layout = TextLayout(meaning, delimiter, header, count_line, comments, raw, table.lines - 1,
+                        header_line, count_index)
+    cloud = cloud_from_table(path, table.values, table.lines, meaning,
+                             dtype=np.dtype(np.float64), layout=layout, normals=normals)
+    layout = dataclasses.replace(layout, digest=_digest(cloud.points, cloud.fields))
+    return dataclasses.replace(cloud, layout=layout)
+
+
+def _quoted(header: bytes, names: Sequence[str]) -> list[bytes]:
+    """`names` in the style of `header`'s first name (quoted ``"x"`` or ``'x'``, or bare)."""
+    token = header.split(b"#", 1)[0].strip()[:1]
+    quote = token if token in (b'"', b"'") else b""
+    return [quote + n.encode("utf-8") + quote for n in names]
+
+
+def _insert(line: bytes, cells: Sequence[bytes], sep: bytes, ncols: int) -> bytes:
+    """`line` with `cells` after its last value (before trailing spaces, ``\\r``, a comment,
+    and a delimiter that closes a row of `ncols` values, ``1,2,3,``), each after `sep` (for
+    whitespace files: the whitespace before the line's last value, a tab or a space)."""
+    content, hash_, comment = line.partition(b"#")
+    body = content.rstrip()
+    end = len(body)
+    if sep.strip():
+        if body.endswith(sep) and body.count(sep) == ncols:
+            end -= len(sep)
+    else:
+        last = _LAST_GAP.search(body)
+        sep = b"\t" if last is not None and last.group(1) == b"\t" else b" "
+    return body[:end] + b"".join(sep + c for c in cells) + content[end:] + hash_ + comment
+
+
+def _replace_cells(line: bytes, sep: bytes, where: Sequence[int],
+                   cells: Sequence[bytes]) -> bytes:
+    """`line` with its values at 0-based columns `where` replaced by `cells`, every other
+    character as it was (an empty cell of a delimited line is filled)."""
+    content, hash_, comment = line.partition(b"#")
+    if sep.strip():
+        parts = content.split(sep)
+        for c, cell in zip(where, cells, strict=True):
+            parts += [b""] * (c + 1 - len(parts))  # a row shortened by a closing delimiter
+            old = parts[c]
+            body = old.strip()
+            if body:
+                i = old.index(body)
+                parts[c] = old[:i] + cell + old[i + len(body):]
+            else:
+                parts[c] = cell + (b"\r" if old.endswith(b"\r") else b"")
+        return sep.join(parts) + hash_ + comment
+    pieces = re.split(rb"(\s+)", content)  # values at the even positions
+    values = [i for i in range(0, len(pieces), 2) if pieces[i]]
+    for c, cell in zip(where, cells, strict=True):
+        pieces[values[c]] = cell
+    return b"".join(pieces) + hash_ + comment
+
+
+def _exact_bytes(cloud: Cloud, layout: TextLayout, ext: str) -> bytes:
+    """The input's bytes, each data line with the normals appended or put in place."""
+    lines = layout.raw.split(b"\n")
+    if layout.count_index is not None and ext != ".pts":
+        lines[layout.count_index] = None  # type: ignore[call-overload]
+    if cloud.normals is not None:
+        nrm = np.asarray(cloud.normals)
+        cols = [nrm[:, i] for i in range(3)]
+        sep = layout.delimiter.encode()
+        plain = re.escape(sep) if sep.strip() else rb"[ \t]"
+        if layout.columns.normals is None and \
+                (sep.strip() or b"\t" not in layout.raw) and \
+                not re.search(rb"[#\r]|(?:%s)(?:\n|$)" % plain, layout.raw):
+            # Nothing to step around (comments, \r, closing delimiters): append whole rows.
+            sep = sep if sep.strip() else b" "
+            tails = format_rows(cols, column_formats(cols), sep.decode()).split(b"\n")
+            for row, tail in zip(layout.rows.tolist(), tails, strict=False):
+                lines[row] += sep + tail
+            cells = None
+        else:
+            cells = format_rows(cols, column_formats(cols), "\n").split(b"\n")[:-1]
+            cells = [cells[i::3] for i in range(3)]
+        ncols = len(layout.columns.names)
+        where = layout.columns.normals
+        if where is None:
+            if cells is not None:
+                for row, a, b, c in zip(layout.rows.tolist(), *cells, strict=True):
+                    lines[row] = _insert(lines[row], (a, b, c), sep, ncols)
+            if layout.header_line is not None:
+                head = lines[layout.header_line]
+                lines[layout.header_line] = _insert(
+                    head, _quoted(head, DEFAULT_NORMAL_NAMES), sep, ncols)
+        else:
+            for row, a, b, c in zip(layout.rows.tolist(), *cells, strict=True):
+                lines[row] = _replace_cells(lines[row], sep, where, (a, b, c))
+    return b"\n".join(line for line in lines if line is not None)
 
 
 def text_bytes(cloud: Cloud, ext: str) -> bytes:
-    """The text file of `cloud`: in its input's layout when it was read from text."""
+    """The text file of `cloud`: when read from text, its input's characters line for line
+    (normals appended or put in place) if the points and fields are as read, else in its
+    input's layout (delimiter, header, comments, column order)."""
     layout = cloud.layout if isinstance(cloud.layout, TextLayout) else None
+    if layout is not None and layout.rows is not None \
+            and len(layout.rows) == len(cloud.points) \
+            and _digest(np.asarray(cloud.points), cloud.fields) == layout.digest:
+        return _exact_bytes(cloud, layout, ext)
     columns = ordered_columns(cloud, None if layout is None else layout.columns)
     names = [name for name, _ in columns]
     values = [v for _, v in columns]

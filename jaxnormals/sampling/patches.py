@@ -85,14 +85,14 @@ def tree_order(tree: cKDTree, indices: np.ndarray, *, rank: np.ndarray | None = 
     (``tree.indices``), so that consecutive positions hold nearby points.
 
     Queries made in this order touch the same tree nodes and cloud rows one after the
-    other: 256-neighbour queries on a 1M-point cloud given in random order ran 2.2x faster
-    (bench/README.md, "Query order"). Results of per-point computations do not change.
+    other: neighbour queries on a cloud given in random order run faster (bench/README.md,
+    "Figures behind constants"). Results of per-point computations do not change.
 
     Args:
       tree: the cKDTree of the cloud `indices` point into.
       indices: (M,) int point indices in [0, tree.n).
       rank: `leaf_rank(tree)`, to reuse across calls (without it every call makes it anew,
-        a pass over all N points: on a 10M-point cloud 70 ms and 80 MB per call).
+        a pass over all N points and an (N,) array per call).
     Returns:
       (M,) int64 permutation of range(M).
     """
@@ -234,7 +234,7 @@ class PatchSampler:
 
     @classmethod
     def from_cloud(cls, cloud: Any, **kwargs: Any) -> PatchSampler:
-        """A sampler of a :class:`jaxnormals.io.PointCloud` (its name goes in errors).
+        """A sampler of a :class:`jaxnormals.io.PCPNetShape` (its name goes in errors).
 
         Args:
           cloud: an object with ``points`` (N, 3), ``normals`` (N, 3) | None and ``name``.

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from jaxnormals import checkpoints, distributed, nets
 from jaxnormals.checkpoints import RunPaths
-from jaxnormals.config import Config, same_network, same_parameters, validate
+from jaxnormals.config import HEAD_FIELDS, Config, same_network, same_parameters, validate
 from jaxnormals.datasets import pcpnet
 from jaxnormals.errors import CheckpointError, ConfigError, JaxNormalsError
 from jaxnormals.inference import Model, predict
@@ -94,31 +94,59 @@ def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) 
     from the shipped weights: every variable restored). The scales of that one run may
     differ from config's: patches are in radius units, so subnetwork s trained at radius
     r_s starts fine-tuning at config's r_s; likewise its K and neighbourhood rule may differ
-    (the parameter tree does not depend on config.PATCH_FIELDS)."""
+    (the parameter tree does not depend on config.PATCH_FIELDS). So may its normal head
+    (config.HEAD_FIELDS): the variables both trees hold are restored, the others keep their
+    `fresh` values (a weighted fit's residual starts at zero, so the model starts at the
+    fit of the restored classifier)."""
     scales = config.model.scales
     if len(runs) == 1 and len(scales) > 1:
         run_config = checkpoints.read_run_config(runs[0])
         rm = run_config.model
-        if rm.num_scales != len(scales) or not same_network(rm, config.model):
+        if rm.num_scales != len(scales) or not _same_but_head(rm, config.model):
             raise ConfigError(f"--init-from {runs[0]}: one run initialises a {len(scales)}-scale "
                               f"model only when it has {len(scales)} scales (it has "
                               f"{rm.scales}) and its widths and options equal this config's; "
                               f"compare {runs[0]}/config.json, or give one single-scale run "
                               f"per scale")
-        return checkpoints.restore_variables(runs[0], fresh)[0]
+        if same_network(rm, config.model):
+            return checkpoints.restore_variables(runs[0], fresh)[0]
+        return _graft(_restore_own_tree(runs[0], rm), fresh)
     singles = []
-    for scale, run in zip(scales, runs, strict=True):
+    for s, (scale, run) in enumerate(zip(scales, runs, strict=True)):
         run_config = checkpoints.read_run_config(run)
         rm = run_config.model
         if rm.num_scales != 1 or not math.isclose(rm.scales[0], scale):
             raise ConfigError(f"--init-from {run} was trained at scales {rm.scales}, but scale "
                               f"{scale} needs a single-scale run at exactly that scale")
-        if not same_network(rm, config.model):
+        if not _same_but_head(rm, config.model):
             raise ConfigError(f"--init-from {run}: its model widths/options differ from this "
                               f"config's (compare {run}/config.json)")
-        like = jax.eval_shape(lambda rm=rm: nets.init(jax.random.key(0), rm))
-        singles.append(checkpoints.restore_variables(run, like)[0])
+        fresh_single = {name: {"scales": jax.tree.map(lambda x, s=s: x[s:s + 1], tree["scales"])}
+                        for name, tree in fresh.items() if "scales" in tree}
+        singles.append(_graft(_restore_own_tree(run, rm), fresh_single))
     return nets.stack_subnetworks(singles, fresh)
+
+
+def _same_but_head(run_model, model) -> bool:
+    """`same_network` up to the normal head (config.HEAD_FIELDS)."""
+    heads = {field: getattr(model, field) for field in HEAD_FIELDS}
+    return same_network(dataclasses.replace(run_model, **heads), model)
+
+
+def _restore_own_tree(run: str, run_model) -> dict[str, Any]:
+    """A run's variables in its own parameter tree (its config's)."""
+    like = jax.eval_shape(lambda: nets.init(jax.random.key(0), run_model))
+    return checkpoints.restore_variables(run, like)[0]
+
+
+def _graft(restored: Any, fresh: Any) -> Any:
+    """`fresh`'s tree with each leaf that `restored` holds at the same path and shape taken
+    from it; leaves only one of them holds keep `fresh`'s value or are dropped."""
+    if isinstance(fresh, dict):
+        return {key: _graft(restored[key], value)
+                if isinstance(restored, dict) and key in restored else value
+                for key, value in fresh.items()}
+    return restored if np.shape(restored) == np.shape(fresh) else fresh
 
 
 def _log(path: Path, record: dict[str, Any]) -> None:

@@ -1,0 +1,167 @@
+"""The network's inference-only speed paths: the same function as `nets`, computed faster.
+
+`nets` holds the model; this module holds what only prediction uses, each path tested equal
+to the model (tests/test_nets.py, tests/test_perf_equivalence.py):
+
+- folded BatchNorm: each Dense + BatchNorm (running statistics) as one affine map
+  (`folded_affine`, `folded_dense_bn`), the max-pooled layer's bias and ReLU after the max
+  (`folded_pooled_dense_bn`), and the LPFC classifier's first layer as two folded products
+  (`folded_classifier_input`); `nets.SharedMLP` and `nets.PlaneClassifier` call them in
+  inference;
+- distinct points: under the knn rule with K_s < K a patch of scale s is its first K_s points
+  tiled, so subnetwork s runs on those alone (`apply_distinct`);
+- chunks: a batch run a few patches at a time inside one `lax.map` (`in_chunks`).
+
+`apply_inference` is `nets.apply` in inference mode: it picks among these paths.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from jaxnormals import pooling
+from jaxnormals.config import ModelConfig
+from jaxnormals.precision import rounded_dot
+
+__all__ = ["apply_distinct", "apply_inference", "check_distinct", "folded_affine",
+           "folded_classifier_input", "folded_dense_bn", "folded_pooled_dense_bn", "in_chunks"]
+
+# flax.linen.BatchNorm's default epsilon, which the folded maps reproduce.
+BATCHNORM_EPSILON = 1e-5
+
+Variables = dict[str, Any]
+
+
+def folded_affine(variables: Any, i: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Dense_i then BatchNorm_i (running statistics) of `nets.SharedMLP`'s variables as one
+    affine map (kernel (C, W), bias (W,)), float32: BN(xW + b) = x (W s) + (b - mean) s + beta
+    with s = gamma / sqrt(var + eps)."""
+    dense = variables["params"][f"Dense_{i}"]
+    bn_params = variables["params"][f"BatchNorm_{i}"]
+    stats = variables["batch_stats"][f"BatchNorm_{i}"]
+    scale = bn_params["scale"] * jax.lax.rsqrt(stats["var"] + BATCHNORM_EPSILON)
+    return dense["kernel"] * scale, (dense["bias"] - stats["mean"]) * scale + bn_params["bias"]
+
+
+def folded_dense_bn(x: jnp.ndarray, variables: Any, i: int, dtype: Any) -> jnp.ndarray:
+    """Dense_i then BatchNorm_i (running statistics) as one affine map: (..., C) -> (..., W).
+
+    The product takes `dtype` inputs and accumulates and adds the bias in float32
+    (`rounded_dot`), then rounds to `dtype`.
+    """
+    kernel, bias = folded_affine(variables, i)
+    return (rounded_dot(x, kernel, dtype) + bias).astype(dtype)
+
+
+def folded_pooled_dense_bn(x: jnp.ndarray, variables: Any, i: int, dtype: Any, *,
+                           relu: bool) -> jnp.ndarray:
+    """max_k [ReLU](BN(x_k W + b)) for x (B, K, C) -> (B, W), in `dtype`.
+
+    max_k (x_k W + b) = max_k (x_k W) + b, and ReLU and rounding commute with the max (all
+    monotone): they act on the (B, W) maximum instead of on the (B, K, W) products
+    (bit-identical to the per-point layer followed by the max).
+    """
+    kernel, bias = folded_affine(variables, i)
+    x = jnp.max(rounded_dot(x, kernel, dtype), axis=-2) + bias
+    return (jax.nn.relu(x) if relu else x).astype(dtype)
+
+
+def folded_classifier_input(variables: Any, point_feats: jnp.ndarray,
+                            global_feat: jnp.ndarray, dtype: Any) -> jnp.ndarray:
+    """`nets.PlaneClassifier`'s first layer in inference: ReLU(BN(point_in(p) + global_in(g)))
+    with BatchNorm's running statistics folded into both products.
+
+    Args:
+      variables: the classifier's variables (``point_in``, ``global_in``, ``BatchNorm_0``).
+      point_feats: (B, K, C1) per-point features.
+      global_feat: (B, C2) global features.
+      dtype: the compute dtype.
+    Returns:
+      (B, K, W) activations in `dtype`.
+    """
+    p, stats = variables["params"], variables["batch_stats"]["BatchNorm_0"]
+    scale = p["BatchNorm_0"]["scale"] * jax.lax.rsqrt(stats["var"] + BATCHNORM_EPSILON)
+    shift = (p["point_in"]["bias"] - stats["mean"]) * scale + p["BatchNorm_0"]["bias"]
+    per_patch = rounded_dot(global_feat, p["global_in"]["kernel"] * scale, dtype) + shift
+    h = rounded_dot(point_feats, p["point_in"]["kernel"] * scale, dtype) + per_patch[..., None, :]
+    return jax.nn.relu(h).astype(dtype)
+
+
+def check_distinct(distinct_points: Sequence[int] | None,
+                   config: ModelConfig) -> tuple[int, ...] | None:
+    """`distinct_points` as a tuple, or None when every scale uses all K points.
+
+    Raises:
+      ValueError: not one divisor of K per scale.
+    """
+    if distinct_points is None:
+        return None
+    distinct = tuple(int(d) for d in distinct_points)
+    k = config.num_points
+    if len(distinct) != config.num_scales or any(d < 1 or k % d for d in distinct):
+        raise ValueError(f"distinct_points must give one divisor of K = {k} per scale "
+                         f"({config.num_scales}), got {distinct_points}")
+    return None if all(d == k for d in distinct) else distinct
+
+
+def in_chunks(fn: Callable[[jnp.ndarray], Any], patches: jnp.ndarray, chunk: int | None):
+    """fn(patches), or over chunks of `chunk` patches (zero-padded at the end) in a lax.map."""
+    if chunk is None or chunk >= patches.shape[0]:
+        return fn(patches)
+    if chunk < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk}")
+    return pooling.chunked(fn, int(chunk), patches)
+
+
+def apply_distinct(variables: Variables, patches: jnp.ndarray, config: ModelConfig,
+                   distinct: tuple[int, ...], chunk_size: int | None):
+    """Inference with subnetwork s on the first distinct[s] points of its (B, S, K, 3)
+    patches: the stacked parameters are sliced per scale (the vmap of
+    `nets.NormalEstimator` needs one K). Returns `nets.apply`'s ((B, 3) normals, extras)."""
+    from jaxnormals import nets  # nets imports this module
+
+    k = config.num_points
+    params, stats = variables["params"], variables.get("batch_stats", {})
+
+    def scale_variables(s: int) -> Variables:
+        return {name: jax.tree.map(lambda x: x[s], tree["scales"])
+                for name, tree in (("params", params), ("batch_stats", stats)) if "scales" in tree}
+
+    def gate_variables() -> Variables:
+        return {name: tree["gate"] for name, tree in (("params", params), ("batch_stats", stats))
+                if "gate" in tree}
+
+    def run(x: jnp.ndarray):
+        outs = []
+        for s, d in enumerate(distinct):
+            out = nets.SingleScaleNet(config).apply(scale_variables(s), x[:, s, :d], False)
+            out["point_logits"] = jnp.tile(out["point_logits"], (1, k // d))
+            outs.append(out)
+        out = {name: jnp.stack([o[name] for o in outs], axis=1) for name in outs[0]}
+        return nets.select_scale(
+            out, config, lambda g: nets.ScaleGate(config).apply(gate_variables(), g, False))
+
+    normal, extras = in_chunks(run, patches, chunk_size)
+    chex.assert_shape(normal, (patches.shape[0], 3))
+    return normal, extras
+
+
+def apply_inference(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
+                    chunk_size: int | None = None,
+                    distinct_points: Sequence[int] | None = None):
+    """`nets.apply` in inference mode (see there for the arguments): the model on every
+    patch point, or each subnetwork on its distinct points; in chunks when asked."""
+    from jaxnormals import nets  # nets imports this module
+
+    distinct = check_distinct(distinct_points, config)
+    if distinct is not None:
+        return apply_distinct(variables, patches, config, distinct, chunk_size)
+    model = nets.build(config)
+    normal, extras = in_chunks(lambda x: model.apply(variables, x, False), patches, chunk_size)
+    chex.assert_shape(normal, (patches.shape[0], 3))
+    return normal, extras
