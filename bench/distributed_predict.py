@@ -4,11 +4,11 @@
 
 Writes a cloud of N points (a plane beside a sphere: the fast path's and the network's),
 runs ``jaxnormals predict`` on it once in one process and once in P processes started with
-``--distributed`` (a coordinator on 127.0.0.1), and prints one JSON line: the wall time of
-each (process start, model load and compilation included, as a user sees it), points/s,
-and whether the two output files are byte-identical. On a machine with C cores the P
-processes share them (XLA's thread pools are not split): a speed-up needs hosts or devices
-beyond one process's, this measures the overhead and checks the result.
+``--distributed 127.0.0.1:PORT,P,I`` (process 0 the coordinator), and prints one JSON
+line: the wall time of each (process start, model load and compilation included, as a user
+sees it), points/s, and whether the two output files are byte-identical. On a machine with
+C cores the P processes share them (XLA's thread pools are not split): a speed-up needs
+hosts or devices beyond one process's, this measures the overhead and checks the result.
 """
 
 from __future__ import annotations
@@ -68,13 +68,12 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / "cloud.xyz"
         np.savetxt(src, cloud(args.points), fmt="%.6f")
-        base = [sys.executable, "-m", "jaxnormals", "predict", str(src), "--ckpt", args.ckpt,
-                "--no-progress", "-q", *args.extra.split()]
+        base = [sys.executable, "-m", "jaxnormals", "predict", str(src), "--model", args.ckpt,
+                "-q", *args.extra.split()]
         one = timed([[*base, "-o", str(Path(tmp) / "one.xyz")]], env)
         port = free_port()
         many = timed([[*base, "-o", str(Path(tmp) / "many.xyz"), "--distributed",
-                       "--coordinator", f"127.0.0.1:{port}", "--num-processes",
-                       str(args.processes), "--process-id", str(i)]
+                       f"127.0.0.1:{port},{args.processes},{i}"]
                       for i in range(args.processes)], env)
         same = (Path(tmp) / "one.xyz").read_bytes() == (Path(tmp) / "many.xyz").read_bytes()
     print(json.dumps({"points": args.points, "processes": args.processes, "ckpt": args.ckpt,

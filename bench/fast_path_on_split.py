@@ -5,10 +5,13 @@
 
 `evaluate.py` scores the network at every evaluated point; this script takes those per-point
 errors (``per_cloud/<method>/<cloud>.npz``) and replaces them by the PCA error wherever the
-fast path would have answered (`inference.classical_tiers` with the model's tiers: the
-16-point and the wide neighbourhood's surface variation below their thresholds), which is
-exactly the default `predict` output since knn patches do not depend on which points go to
-the network. ``--wide-variation 0`` scores the small tier alone. Prints, per category, the
+fast path would have answered (the flat-PCA stages of `inference.cloud_normals`,
+`stages.run_tiers`, at the model's thresholds: the 16-point and the wide neighbourhood's
+surface variation below them), which is exactly `inference.cloud_normals` at those points
+with the shared tier off (``--set inference.share_angle=0``; on a sparse query it has no
+anchors anyway), since knn patches do not depend on which points go to the network.
+``--wide-variation T`` scores the wide tier at T (``--set inference.wide_variation=T``; 0:
+the small tier alone). Prints, per category, the
 mean over clouds of the per-cloud angle RMSE of the network and of the default (fast path
 on), the share of points on the fast path, and the Average's relative change as one JSON
 line.
@@ -22,8 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxnormals import inference, io, predict
+from jaxnormals import inference, io
 from jaxnormals.evaluation import read_categories
+from jaxnormals.inference import stages
+from jaxnormals.options import PredictOptions
 
 
 def main() -> None:
@@ -37,17 +42,21 @@ def main() -> None:
     p.add_argument("--wide-variation", type=float, default=None,
                    help="the wide tier's threshold instead of the model's (0 = off)")
     args = p.parse_args()
-    config = predict.resolve_model(None if args.ckpt == "default" else args.ckpt).config
+    config = inference.resolve_model(None if args.ckpt == "default" else args.ckpt).config
+    changes = () if args.wide_variation is None else (
+        f"inference.wide_variation={args.wide_variation!r}",)
+    settings = PredictOptions(settings=changes).inference(config.inference)
     names = io.read_shape_list(args.data / args.testset)
     rows = {}
     for name in names:
         record = np.load(args.results / "per_cloud" / args.method / f"{name}.npz")
         query, network = record["query_indices"], record["errors_deg"].astype(np.float64)
         cloud = io.read_pcpnet_cloud(args.data, name)
-        tiers = inference.fast_path_tiers(config.inference, len(cloud.points),
-                                          wide_variation=args.wide_variation)
+        tiers = [(k, t) for k, t in ((settings.fast_neighbours, settings.fast_variation),
+                                     (settings.wide_neighbours, settings.wide_variation))
+                 if t > 0 and len(cloud.points) >= k]
         normals = np.zeros((query.size, 3), np.float32)
-        flat, _ = inference.classical_tiers(cloud.points, query, tiers, normals)
+        flat, _ = stages.run_tiers(cloud.points, query, tiers, normals)
         truth = cloud.normals[query].astype(np.float64)
         cos = np.abs(np.sum(normals * truth, 1)) / np.linalg.norm(truth, axis=1)
         pca = np.degrees(np.arccos(np.clip(cos, 0, 1)))
@@ -61,9 +70,8 @@ def main() -> None:
               f"  fast share {table[category][2]:6.1%}")
     average = np.mean([v for v in table.values()], axis=0)
     print(json.dumps({"results": str(args.results),
-                      "threshold": config.inference.fast_variation,
-                      "wide_variation": (config.inference.wide_variation if args.wide_variation
-                                         is None else args.wide_variation),
+                      "threshold": settings.fast_variation,
+                      "wide_variation": settings.wide_variation,
                       "network_average": round(float(average[0]), 3),
                       "default_average": round(float(average[1]), 3),
                       "change": round(float(average[1] / average[0] - 1), 4),

@@ -1,13 +1,13 @@
-"""The shipped network alone in float32 and bfloat16: patches/s of `predict`'s compiled forward.
+"""The shipped network alone in float32 and bfloat16: patches/s of the compiled forward.
 
     python bench/network_dtype.py [--ckpt default] [--batches 16,64] [--rounds 2]
 
 Cuts patches around random points of a 200k-point unit sphere with the model's own sampler,
-then times the jitted forward that `predict` uses (`prediction._forward`, with the sampler's
-distinct points) on the same patches: the median of `--repeats` calls after one warm-up, for
-each dtype and batch size, the dtypes interleaved in `--rounds` rounds (the machine is
-shared). Prints one JSON line per measurement and whether this machine counts as having fast
-bf16 (`inference.fast_bf16`, what ``inference.dtype = "auto"`` follows).
+then times the jitted forward that `inference.run_network` uses (`prediction._forward`, with
+the sampler's distinct points) on the same patches: the median of `--repeats` calls after
+one warm-up, for each dtype and batch size, the dtypes interleaved in `--rounds` rounds (the
+machine is shared). Prints one JSON line per measurement and whether this machine counts as
+having fast bf16 (`inference.fast_bf16`, what ``inference.dtype = "auto"`` follows).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import time
 import jax
 import numpy as np
 
-from jaxnormals import inference, predict
+from jaxnormals import inference
 from jaxnormals.inference.prediction import _forward
 
 
@@ -31,7 +31,7 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--repeats", type=int, default=8)
     args = p.parse_args()
-    model = predict.resolve_model(None if args.ckpt == "default" else args.ckpt)
+    model = inference.resolve_model(None if args.ckpt == "default" else args.ckpt)
     rng = np.random.default_rng(0)
     points = rng.standard_normal((200_000, 3)).astype(np.float32)
     points /= np.linalg.norm(points, axis=1, keepdims=True)

@@ -1,6 +1,6 @@
 """Where a `jaxnormals predict` run's system time goes: the command under process settings.
 
-Runs ``python -m jaxnormals predict CLOUD -o OUT.npy --no-progress`` once per variant and
+Runs ``python -m jaxnormals predict CLOUD -o OUT.npy`` once per variant and
 round (variants interleaved, the order rotated each round: the machine is shared) and
 reads the child's resource usage from ``os.wait4`` (the figures ``/usr/bin/time -v``
 prints): wall, user and system seconds, minor page faults, voluntary and involuntary
@@ -74,8 +74,8 @@ def start(cloud: Path, out: Path, env_extra: dict[str, str]) -> dict[str, Any]:
     """Starts one predict run; returns its handle (the process and its output files)."""
     env = dict(os.environ, **env_extra)
     env.setdefault("PYTHONPATH", str(ROOT))
-    cmd = [sys.executable, "-m", "jaxnormals", "predict", str(cloud), "-o", str(out),
-           "--no-progress"]
+    # Not --quiet: its summary line (stdout) gives the prediction's own seconds.
+    cmd = [sys.executable, "-m", "jaxnormals", "predict", str(cloud), "-o", str(out)]
     stdout, stderr = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, env=env, stdout=stdout, stderr=stderr)

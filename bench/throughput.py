@@ -60,7 +60,7 @@ from sampler import patches_per_s as sampler_rate  # noqa: E402
 
 from jaxnormals import nets, netsize  # noqa: E402
 from jaxnormals.config import Config, ModelConfig, TrainConfig, load_preset  # noqa: E402
-from jaxnormals.inference import predict, random_model  # noqa: E402
+from jaxnormals.inference import random_model, run_network  # noqa: E402
 from jaxnormals.sampling import PatchBatch, PatchSampler, TrainBatches, prefetch  # noqa: E402
 from jaxnormals.training import create_train_state, device_batch, make_train_step  # noqa: E402
 
@@ -287,9 +287,9 @@ def main(argv: list[str] | None = None) -> None:
     if "predict" not in skip:
         model = random_model(cpu)
         query = np.random.default_rng(0).permutation(len(points))[:args.predict_points]
-        predict(model, points, query[:args.predict_batch], batch_size=args.predict_batch)
+        run_network(model, points, query[:args.predict_batch], batch_size=args.predict_batch)
         t0 = time.perf_counter()
-        predict(model, points, query, batch_size=args.predict_batch)
+        run_network(model, points, query, batch_size=args.predict_batch)
         rate = query.size / (time.perf_counter() - t0)
         emit("predict_points_per_s", "cpu", rate, "points/s", None,
              seconds_for_100k=round(1e5 / rate, 1), peak_rss_mb=round(peak_rss_mb(), 1),

@@ -6,7 +6,8 @@
 For every cloud of the list, the network's normals (fast path off) and the PCA normals and
 surface variations of both fast-path neighbourhoods (`inference.fast_neighbours` and
 `inference.wide_neighbours` points) are computed once at the first `--points` `.pidx`
-points. A threshold's result is then exactly what `predict_normals` returns, since knn
+points. A threshold's result is then exactly what `inference.cloud_normals` returns with
+that threshold and the shared tier off (``--set inference.share_angle=0``), since knn
 patches do not depend on which points go to the network:
 
 - ``--tier fast``: the PCA normal of the small neighbourhood where its variation is below
@@ -29,7 +30,8 @@ import re
 
 import numpy as np
 
-from jaxnormals import baselines, io, predict
+from jaxnormals import baselines, inference, io
+from jaxnormals.options import PredictOptions
 
 THRESHOLDS = (0.0005, 0.001, 0.002, 0.004, 0.008, 0.012, 0.016, 0.024, 0.032, 0.04, 0.048,
               0.064)
@@ -66,20 +68,20 @@ def main() -> None:
     p.add_argument("--tolerance", type=float, default=0.005,
                    help="allowed relative increase of the mean RMSE (0.005 = 0.5%%)")
     args = p.parse_args()
-    model = predict.resolve_model(None if args.ckpt == "default" else args.ckpt)
-    inference = model.config.inference
-    small = inference.fast_variation if args.fast_variation is None else args.fast_variation
-    wide_k = args.wide_neighbours or inference.wide_neighbours
+    model = inference.resolve_model(None if args.ckpt == "default" else args.ckpt)
+    exact = PredictOptions(preset="exact")  # the network at every point
+    settings = model.config.inference
+    small = settings.fast_variation if args.fast_variation is None else args.fast_variation
+    wide_k = args.wide_neighbours or settings.wide_neighbours
     names = io.read_shape_list(f"{args.data}/{args.list}")
     network, fast, fast_var, wide, wide_var = [], [], [], [], []
     for name in names:
         cloud = io.read_pcpnet_cloud(args.data, name)
         query = cloud.pidx[:args.points]
         truth = cloud.normals[query]
-        network.append(_angles(predict.predict_normals(model, cloud.points, query,
-                                                       fast_variation=0.0, share_angle=0.0),
-                               truth))
-        for k, normals_out, variation_out in ((inference.fast_neighbours, fast, fast_var),
+        network.append(_angles(inference.cloud_normals(model, cloud.points, exact,
+                                                       query_indices=query).normals, truth))
+        for k, normals_out, variation_out in ((settings.fast_neighbours, fast, fast_var),
                                               (wide_k, wide, wide_var)):
             normals, variation = baselines.pca_with_variation(
                 cloud.points, query, k=min(k, len(cloud.points)), workers=-1)

@@ -5,17 +5,18 @@
 
 The shared tier acts only where the query is dense (a point's near cloud points are queried
 too), so it is scored on predictions of every point of each cloud, not of its ``.pidx``
-subset. Per cloud: the network's normal at every point (the shipped model, the fast path off;
-cached in ``--cache`` as it costs minutes), the fast path's tiers as `predict_normals` runs
-them, and then, for every (stride, neighbours, min anchors, max angle) of the grid, exactly
-what `predict_normals` returns with those settings (knn patches depend on (seed, centre)
-alone, so the network's normals at the anchors and at the points left to it are the ones
-cached). `--fast-variations` replays the fast path's threshold too (0: the fast path off),
-each with and without the tier. Prints one JSON line per setting: the mean over clouds of the
-per-cloud angle RMSE (all points, and the ``.pidx`` points of the same whole-cloud
-prediction), its change against the default without the tier and against the network
-everywhere, the change against the network per density (read from the names), and the share
-of points the network still runs on.
+subset. Per cloud: the network's normal at every point (the shipped model, the ``exact``
+preset; cached in ``--cache`` as it costs minutes), the fast path's tiers as
+`inference.cloud_normals` runs them (`stages.run_tiers`), and then, for every (stride,
+neighbours, min anchors, max angle) of the grid, exactly what `inference.cloud_normals`
+returns with those settings (``--set inference.share_stride=S`` and the like; knn patches
+depend on (seed, centre) alone, so the network's normals at the anchors and at the points
+left to it are the ones cached). `--fast-variations` replays the fast path's threshold too
+(0: the fast path off), each with and without the tier. Prints one JSON line per setting:
+the mean over clouds of the per-cloud angle RMSE (all points, and the ``.pidx`` points of
+the same whole-cloud prediction), its change against the default without the tier and
+against the network everywhere, the change against the network per density (read from the
+names), and the share of points the network still runs on.
 """
 
 from __future__ import annotations
@@ -30,21 +31,33 @@ from pathlib import Path
 import numpy as np
 
 from jaxnormals import inference, io, metrics
-from jaxnormals.inference import sharing
+from jaxnormals.inference import sharing, stages
+from jaxnormals.options import PredictOptions
 
 
 def network_normals(model, cloud, cache: Path | None) -> np.ndarray:
-    """The network's normals at every point (fast path and shared tier off), cached as
-    ``<name>.npy``."""
+    """The network's normals at every point (the exact preset: the fast path and the shared
+    tier off), cached as ``<name>.npy``."""
     path = None if cache is None else cache / f"{cloud.name}.npy"
     if path is not None and path.exists():
         return np.load(path)
-    normals = inference.predict_normals(model, cloud.points, fast_variation=0.0,
-                                        share_angle=0.0)
+    normals = inference.cloud_normals(model, cloud.points,
+                                      PredictOptions(preset="exact")).normals
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         np.save(path, normals)
     return normals
+
+
+def flat_tiers(model_settings, fast_variation: float, num_points: int) -> list[tuple[int, float]]:
+    """The flat-PCA stages `inference.cloud_normals` runs with ``--set
+    inference.fast_variation=F`` (the wide tier at the model's threshold): [(neighbour count,
+    variation threshold), ...], those whose threshold is 0 or whose neighbourhood the cloud
+    of `num_points` points cannot fill left out."""
+    s = PredictOptions(settings=(f"inference.fast_variation={fast_variation!r}",)).inference(
+        model_settings)
+    tiers = [(s.fast_neighbours, s.fast_variation), (s.wide_neighbours, s.wide_variation)]
+    return [(k, t) for k, t in tiers if t > 0 and num_points >= k]
 
 
 def density(name: str) -> str:
@@ -96,11 +109,9 @@ def main() -> None:
         pidx = cloud.pidx
         network_rows.append((rmse(network, truth), rmse(network, truth, pidx)))
         for fast in fast_variations:
-            tiers = inference.fast_path_tiers(inference_config, len(query),
-                                              fast_variation=fast)
+            tiers = flat_tiers(inference_config, fast, len(query))
             default = network.copy()
-            taken, _ = inference.classical_tiers(sampler.points, query, tiers, default,
-                                                 tree=tree)
+            taken, _ = stages.run_tiers(sampler.points, query, tiers, default, tree=tree)
             scores[(fast, None)].append((rmse(default, truth), rmse(default, truth, pidx),
                                          1.0 - taken.mean()))
             positions = np.flatnonzero(~taken)

@@ -65,7 +65,14 @@ def run_processes(commands: list[list[str]], cwd: Path) -> list[subprocess.Compl
 
 
 def distributed_flags(port: int, process: int) -> list[str]:
+    """`jaxnormals predict`'s one-value form: --distributed HOST:PORT,P,I."""
     return ["--distributed", f"127.0.0.1:{port},2,{process}"]
+
+
+def train_distributed_flags(port: int, process: int) -> list[str]:
+    """train.py's flags (shared with evaluate.py through `flags.add_distributed`)."""
+    return ["--distributed", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+            "--process-id", str(process)]
 
 
 # --- pure pieces, in this process -------------------------------------------------------
@@ -278,7 +285,7 @@ def test_two_processes_train_as_one_process(tmp_path):
     assert one.returncode == 0, one.stderr[-4000:]
     port = free_port()
     two = run_processes([command + ["--workdir", str(tmp_path / "two")]
-                         + distributed_flags(port, i) for i in range(2)], tmp_path)
+                         + train_distributed_flags(port, i) for i in range(2)], tmp_path)
     alone, summary = json.loads(printed(one)[-1]), json.loads(printed(two[0])[-1])
     assert summary["steps"] == alone["steps"] == 4, (summary, alone)
     assert printed(two[1]) == [], two[1].stdout

@@ -299,5 +299,6 @@ def test_missing_extra_names_the_pip_command(tmp_path, monkeypatch, ext, package
     monkeypatch.setitem(sys.modules, package, None)  # `import package` now fails
     (tmp_path / f"a{ext}").write_bytes(b"\0" * 64)
     with pytest.raises(InputError, match=rf"a\{ext}: {ext} files need the optional package "
-                                         rf"{package}: pip install 'jaxnormals\[las\]'"):
+                                         rf"{package}: pip install 'laspy\[lazrs\]' pye57 "
+                                         rf"\(from a checkout: pip install -e '\.\[las\]'\)"):
         io.read_cloud(tmp_path / f"a{ext}")

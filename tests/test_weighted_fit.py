@@ -86,9 +86,10 @@ def test_inference_computes_the_training_function(options):
     rng = np.random.default_rng(6)
     patches, _ = plane_patches(rng, 16, 2, config.num_points)
     patches = jnp.asarray(patches + 0.1 * rng.normal(size=patches.shape).astype(np.float32))
-    trained, extras = nets.apply(variables, patches, config=config, train=True)
-    inferred, inferred_extras = nets.apply(dict(variables, batch_stats=extras["batch_stats"]),
-                                           patches, config=config)
+    trained, extras = jax.jit(lambda v, x: nets.apply(v, x, config=config, train=True))(
+        variables, patches)
+    inferred, inferred_extras = jax.jit(lambda v, x: nets.apply(v, x, config=config))(
+        dict(variables, batch_stats=extras["batch_stats"]), patches)
     np.testing.assert_allclose(inferred_extras["scale_normals"], extras["scale_normals"],
                                atol=2e-4)
     np.testing.assert_allclose(inferred, trained, atol=2e-4)
@@ -143,7 +144,7 @@ def test_the_normal_loss_trains_the_classifier_only_through_the_fit(options):
                                config=config, train=True)
         return multitask_loss(extras, batch, plane_weight=0.0)[0]
 
-    grads = jax.grad(loss_fn)(variables["params"])
+    grads = jax.jit(jax.grad(loss_fn))(variables["params"])
     classifier = optax.tree.norm(grads["scales"]["classifier"])
     assert np.isfinite(classifier)
     assert (classifier > 0) == (config.normal_head == "weighted_fit")
