@@ -179,8 +179,11 @@ def test_fused_pooled_layer_equals_textbook_in_train_mode(relu, duplicates):
                                atol=1e-4, rtol=1e-4)
 
 
-@pytest.mark.parametrize("extra", [{}, {"feature_transform": True, "plane_classifier": False},
-                                   {"pca_frame": True, "scales": (0.03, 0.05)}])
+# The default run keeps one variant; the other two take minutes to compile on 2 cores.
+@pytest.mark.parametrize("extra", [
+    pytest.param({}, marks=pytest.mark.slow),
+    {"feature_transform": True, "plane_classifier": False},
+    pytest.param({"pca_frame": True, "scales": (0.03, 0.05)}, marks=pytest.mark.slow)])
 def test_fused_pooling_model_step_equals_textbook(extra):
     """The whole model's train-mode loss gradient with fused pooling = without."""
     from jaxnormals import losses
