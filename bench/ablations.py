@@ -90,7 +90,7 @@ def score(workdir: Path, data_dir: Path, list_file: str, *, points: int) -> dict
     """Per-cloud angle RMSE (degrees) of a run's best checkpoint at the first `points`
     ``.pidx`` points (0: all) of each cloud of `list_file`."""
     from jaxnormals.datasets import pcpnet
-    from jaxnormals.inference import load_model, predict
+    from jaxnormals.inference import load_model, run_network
     from jaxnormals.metrics import rmse_deg
 
     model = load_model(workdir)
@@ -98,7 +98,7 @@ def score(workdir: Path, data_dir: Path, list_file: str, *, points: int) -> dict
     for cloud in pcpnet.load_split(data_dir, list_file):
         query = cloud.pidx if cloud.pidx is not None else np.arange(len(cloud.points))
         query = query[:points] if points > 0 else query
-        pred = predict(model, cloud.points, query, name=cloud.name)
+        pred = run_network(model, cloud.points, query, name=cloud.name)
         values[cloud.name] = rmse_deg(pred.normals, cloud.normals[query])
     return values
 

@@ -34,7 +34,6 @@ from jaxnormals.inference import (
     default_model_path,
     export_model,
     load_default_model,
-    predict_normals,
     resolve_model,
 )
 from jaxnormals.options import DEFAULT_BATCH_SIZE, Orient, Orientation, PredictOptions
@@ -47,7 +46,6 @@ __all__ = [
     "export_model",
     "load_default_model",
     "orient_normals",
-    "predict_normals",
     "resolve_model",
     "write_normals",
 ]

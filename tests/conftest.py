@@ -7,6 +7,7 @@ session-scoped, and JAX's persistent compilation cache (see `pytest_configure`) 
 process a test starts load the executables compiled before instead of compiling again.
 """
 
+import contextlib
 import dataclasses
 import os
 import shutil
@@ -27,13 +28,38 @@ TINY_WIDTHS = dict(stn_point_widths=(16, 32), stn_fc_widths=(32,), point_widths_
 
 # The persistent compilation cache, for this process and (through the environment) for every
 # child process a test starts. On CPU JAX caches only programs that took >= 1 s to compile
-# by default; the tiny models' programs take less, so both thresholds are lifted. A cached
-# executable is the one XLA compiled for the same program, options and machine: it changes
-# no result, only when the compiling happens. Least recently used entries go past 1 GiB.
+# by default; the tiny models' programs (and the op-by-op ones of un-jitted code) take less,
+# so both thresholds are lifted. A cached executable is the one XLA compiled for the same
+# program, options and machine: it changes no result, only when the compiling happens.
+# JAX's own size limit is not used: its least-recently-used bookkeeping locks and stamps a
+# file on every read (it needs `filelock`), which made a cold run twice as slow here; the
+# folder is trimmed to CACHE_KEEP_BYTES instead, oldest first, when a session starts.
 _CACHE_ENV = {"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-              "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1",
-              "JAX_COMPILATION_CACHE_MAX_SIZE": str(2**30)}
+              "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1"}
+CACHE_LIMIT_BYTES = 2**30
+CACHE_KEEP_BYTES = 2**29
 _TEMPORARY_CACHE: list[str] = []
+
+
+def trim_cache(folder: Path, limit: int = CACHE_LIMIT_BYTES, keep: int = CACHE_KEEP_BYTES):
+    """Removes the least recently modified files of `folder` until at most `keep` bytes are
+    left, when it holds more than `limit` bytes; returns the number of files removed."""
+    files = []
+    for f in folder.iterdir():
+        with contextlib.suppress(OSError):  # a file another process removed meanwhile
+            stat = f.stat()
+            files.append((stat.st_mtime, stat.st_size, f))
+    total = sum(size for _, size, _ in files)
+    removed = 0
+    if total <= limit:
+        return removed
+    for _, size, f in sorted(files):
+        if total <= keep:
+            break
+        f.unlink(missing_ok=True)
+        total -= size
+        removed += 1
+    return removed
 
 
 def pytest_configure(config):
@@ -49,6 +75,8 @@ def pytest_configure(config):
             folder = tempfile.mkdtemp(prefix="jaxnormals-tests-jax-cache-")
             _TEMPORARY_CACHE.append(folder)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
+    if not hasattr(config, "workerinput"):  # the controller trims, not each xdist worker
+        trim_cache(Path(folder))
     for key, value in _CACHE_ENV.items():
         os.environ.setdefault(key, value)
     if "jax" in sys.modules:  # imported already (by a plugin): its flags were read then
@@ -59,8 +87,6 @@ def pytest_configure(config):
                           float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
         jax.config.update("jax_persistent_cache_min_entry_size_bytes",
                           int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
-        jax.config.update("jax_compilation_cache_max_size",
-                          int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"]))
 
 
 def pytest_unconfigure(config):

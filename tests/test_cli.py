@@ -43,6 +43,12 @@ def _write_input(path: Path, points: np.ndarray) -> None:
         np.savetxt(path, points, fmt="%.6f")
 
 
+def _normals(model, points) -> np.ndarray:
+    """The command's unoriented normals of a cloud with the default options:
+    `inference.cloud_normals`."""
+    return inference.cloud_normals(model, points).normals
+
+
 def _run(*argv):
     return cli.main(["predict", *map(str, argv), "-q"])
 
@@ -57,7 +63,7 @@ def test_round_trip_of_every_format(tmp_path, model_dir, cloud, name):
     back = io.read_cloud(dst)
     np.testing.assert_allclose(back.points, cloud, atol=2e-6)
     read = io.read_cloud(src).points  # as parsed (text rounds to 6 decimals)
-    want = predict.predict_normals(predict.resolve_model(model_dir), read)
+    want = _normals(predict.resolve_model(model_dir), read)
     np.testing.assert_allclose(back.normals, want, atol=2e-6)
     if src.suffix == ".npy":
         assert np.load(dst).shape == (600, 6)
@@ -76,7 +82,7 @@ def test_orientation_flags(tmp_path, model_dir, cloud):
     assert (np.sum(n * -cloud, axis=1) >= 0).all()
     assert _run(src, "-o", tmp_path / "m.npy", "--ckpt", model_dir, "--orient", "consistent",
                 "--set", "inference.orient_neighbours=8") == 0
-    raw = predict.predict_normals(predict.resolve_model(model_dir), cloud)
+    raw = _normals(predict.resolve_model(model_dir), cloud)
     from jaxnormals.orientation import orient_mst
 
     np.testing.assert_allclose(np.load(tmp_path / "m.npy")[:, 3:], orient_mst(cloud, raw, k=8),
@@ -199,8 +205,8 @@ def test_export_writes_one_run_or_the_average_of_several(tmp_path, model_dir, cl
     assert "average of" in capsys.readouterr().out
     want = average_models([load_model(model_dir), load_model(other)])
     for name, model in (("copy", load_model(model_dir)), ("soup", want)):
-        got = predict.predict_normals(predict.resolve_model(str(tmp_path / name)), cloud)
-        np.testing.assert_array_equal(got, predict.predict_normals(model, cloud))
+        got = _normals(predict.resolve_model(str(tmp_path / name)), cloud)
+        np.testing.assert_array_equal(got, _normals(model, cloud))
 
 
 def test_export_errors_are_clear(tmp_path, model_dir, capsys):
@@ -239,7 +245,7 @@ def test_ply_colours_extra_properties_and_faces_survive_predict(tmp_path, model_
     assert got.dtype.names == (*vertex.dtype.names, "nx", "ny", "nz")
     for name in vertex.dtype.names:
         np.testing.assert_array_equal(got[name], vertex[name])
-    want = predict.predict_normals(predict.resolve_model(model_dir), cloud.astype(np.float64))
+    want = _normals(predict.resolve_model(model_dir), cloud.astype(np.float64))
     np.testing.assert_allclose(np.stack([got["nx"], got["ny"], got["nz"]], axis=1), want,
                                atol=1e-6)
     assert len(out["face"].data) == 2
@@ -332,8 +338,7 @@ def test_ckpt_default_names_the_shipped_weights(tmp_path, model_dir, cloud, monk
     monkeypatch.setattr(models, "default_model_path", lambda: Path(model_dir))
     np.savetxt(tmp_path / "c.xyz", cloud)
     assert _run(tmp_path / "c.xyz", "-o", tmp_path / "o.xyz", "--ckpt", "default") == 0
-    want = predict.predict_normals(predict.resolve_model(model_dir),
-                                   io.read_cloud(tmp_path / "c.xyz").points)
+    want = _normals(predict.resolve_model(model_dir), io.read_cloud(tmp_path / "c.xyz").points)
     np.testing.assert_allclose(io.read_cloud(tmp_path / "o.xyz").normals, want, atol=1e-6)
 
 
@@ -390,7 +395,7 @@ def test_many_files_and_a_folder_load_the_model_once(tmp_path, model_dir, cloud,
     model = predict.resolve_model(model_dir)
     for name, pts in (("a.xyz", cloud), ("b.npy", cloud[::2])):
         np.testing.assert_allclose(io.read_cloud(tmp_path / "out" / name).normals,
-                                   predict.predict_normals(model, pts), atol=1e-6)
+                                   _normals(model, pts), atol=1e-6)
 
 
 def test_every_path_is_checked_before_the_model_loads(tmp_path, cloud, monkeypatch, capsys):
@@ -477,8 +482,8 @@ def test_a_folder_keeps_going_past_a_bad_file(tmp_path, model_dir, cloud, capsys
     assert "2 written, 1 skipped, 1 failed" in err
     model = predict.resolve_model(model_dir)
     np.testing.assert_allclose(io.read_cloud(tmp_path / "out" / "c.xyz").normals,
-                               predict.predict_normals(model, io.read_cloud(folder / "c.xyz")
-                                                       .points), atol=1e-6)
+                               _normals(model, io.read_cloud(folder / "c.xyz").points),
+                               atol=1e-6)
 
 
 def test_the_summary_says_where_normals_came_from(tmp_path, cloud, capsys, tiny_knn):
@@ -552,7 +557,7 @@ def test_nan_and_zero_input_normals_are_replaced(tmp_path, model_dir, cloud):
     out = io.read_cloud(tmp_path / "o.txt")
     np.testing.assert_allclose(np.linalg.norm(out.normals, axis=1), 1, atol=1e-5)
     model = predict.resolve_model(model_dir)
-    np.testing.assert_allclose(out.normals, predict.predict_normals(
+    np.testing.assert_allclose(out.normals, _normals(
         model, io.read_cloud(tmp_path / "c.txt", normals="replace").points), atol=1e-5)
 
 

@@ -23,6 +23,7 @@ from jaxnormals import config as config_lib
 from jaxnormals import distributed, inference, training
 from jaxnormals.cli import main as cli_main
 from jaxnormals.inference import BLOCK, load_model
+from jaxnormals.options import PredictOptions
 from jaxnormals.sampling import PatchSampler, TrainBatches
 
 from .conftest import CONFIGS, unit_sphere
@@ -157,11 +158,11 @@ import json, sys, jax, numpy as np
 sys.path.insert(0, {str(ROOT)!r})
 from tests.conftest import unit_sphere
 from jaxnormals.config import load_preset
-from jaxnormals.inference import random_model, predict
+from jaxnormals.inference import random_model, run_network
 model = random_model(load_preset({str(CONFIGS / 'tiny.py')!r}), seed=0)
 points = unit_sphere(600)
-both = predict(model, points, batch_size=30)
-one = predict(model, points, batch_size=30, devices=jax.local_devices()[:1])
+both = run_network(model, points, batch_size=30)
+one = run_network(model, points, batch_size=30, devices=jax.local_devices()[:1])
 print(json.dumps({{"devices": len(jax.local_devices()),
                    "diff": float(np.abs(both.normals - one.normals).max()),
                    "same_scale": bool((both.selected_scale == one.selected_scale).all())}}))
@@ -313,7 +314,9 @@ def test_two_processes_train_as_one_process(tmp_path):
 def test_single_process_prediction_is_unchanged_by_the_split_flag(tiny):
     """`across_processes` with one process is the plain path (no collective runs)."""
     points = flat_and_curved(500)
-    a = inference.predict_normals(tiny, points, fast_variation=0.01, chunk_size=128)
-    b = inference.predict_normals(tiny, points, fast_variation=0.01, chunk_size=128,
-                                  across_processes=True)
-    np.testing.assert_array_equal(a, b)
+    options = PredictOptions(settings=("inference.fast_variation=0.01",
+                                       "inference.chunk_size=128"))
+    a = inference.cloud_normals(tiny, points, options)
+    b = inference.cloud_normals(tiny, points, options, across_processes=True)
+    np.testing.assert_array_equal(a.normals, b.normals)
+    np.testing.assert_array_equal(a.sources, b.sources)

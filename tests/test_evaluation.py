@@ -284,7 +284,7 @@ def test_end_to_end_baselines_only(dataset, tmp_path, capsys):
 
 def test_random_model_end_to_end(data_copy, tmp_path):
     from jaxnormals.config import Config
-    from jaxnormals.inference import predict, random_model
+    from jaxnormals.inference import random_model, run_network
     from jaxnormals.io import read_pcpnet_cloud
     from tests.conftest import tiny_model_config
 
@@ -300,8 +300,8 @@ def test_random_model_end_to_end(data_copy, tmp_path):
     rec = res.per_cloud["tiny-ms"][names[0]]
     # Independent check of the wiring: the .pidx points, the GT normals, the same seed.
     cloud = read_pcpnet_cloud(data, names[0])
-    pred = predict(model, cloud.points, cloud.pidx, batch_size=64, seed=0,
-                         normals=cloud.normals)
+    pred = run_network(model, cloud.points, cloud.pidx, batch_size=64, seed=0,
+                       normals=cloud.normals)
     cos = np.abs((pred.normals * cloud.normals[cloud.pidx]).sum(1))
     want = np.sqrt(np.mean(np.degrees(np.arccos(np.clip(cos, 0, 1))) ** 2))
     assert rec["rmse"] == pytest.approx(want, abs=1e-3)
@@ -337,7 +337,7 @@ def test_plots_are_small_and_subsampled(tmp_path):
 
 def test_radii_runs_the_same_networks_at_other_radii(data_copy, tmp_path, capsys):
     from jaxnormals.config import Config
-    from jaxnormals.inference import at_radii, load_model, predict, random_model
+    from jaxnormals.inference import at_radii, load_model, random_model, run_network
     from jaxnormals.io import read_pcpnet_cloud
     from jaxnormals.predict import export_model
     from tests.conftest import tiny_model_config
@@ -361,7 +361,7 @@ def test_radii_runs_the_same_networks_at_other_radii(data_copy, tmp_path, capsys
     cloud = read_pcpnet_cloud(data_copy, names[0])
     got = {}
     for m in (moved, model):
-        pred = predict(m, cloud.points, cloud.pidx, batch_size=64, seed=0)
+        pred = run_network(m, cloud.points, cloud.pidx, batch_size=64, seed=0)
         got[m.scales] = metrics.rmse_deg(pred.normals, cloud.normals[cloud.pidx])
     per_cloud = json.loads((out / "per_cloud" / "tiny-ms_0.02_0.05" / f"{names[0]}.json")
                            .read_text())

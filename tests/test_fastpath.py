@@ -6,10 +6,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxnormals import baselines, predict
+from jaxnormals import baselines, inference, predict
 from jaxnormals.errors import InputError
+from jaxnormals.inference import stages
+from jaxnormals.options import PredictOptions
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+# Both flat-PCA tiers off: the network at every point (tiny_knn's shared tier is off).
+NO_TIERS = ("inference.fast_variation=0.0", "inference.wide_variation=0.0")
+
+
+def _predict(model, points, query=None, *settings: str) -> inference.CloudNormals:
+    """`inference.cloud_normals` at `query` (None: every point) with these
+    ``inference.FIELD=VALUE`` settings."""
+    return inference.cloud_normals(model, points, PredictOptions(settings=settings),
+                                   query_indices=query)
 
 
 def _plane_with_a_bump(n=6000, seed=0):
@@ -23,9 +34,9 @@ def _plane_with_a_bump(n=6000, seed=0):
 def test_the_fast_path_is_the_network_where_it_runs_and_pca_where_flat(tiny_knn):
     pts = _plane_with_a_bump()
     query = np.arange(0, len(pts), 3)
-    full = predict.predict_normals(tiny_knn, pts, query, fast_variation=0.0)
-    summary = {}
-    fast = predict.predict_normals(tiny_knn, pts, query, fast_variation=0.01, summary=summary)
+    full = _predict(tiny_knn, pts, query, *NO_TIERS).normals
+    result = _predict(tiny_knn, pts, query, "inference.fast_variation=0.01")
+    fast, summary = result.normals, result.summary
     pca, variation = baselines.pca_with_variation(pts, query, k=16)
     flat = variation < 0.01
     assert summary["fast_share"] == pytest.approx(flat.mean())
@@ -43,7 +54,7 @@ def test_the_fast_path_is_the_network_where_it_runs_and_pca_where_flat(tiny_knn)
 
 def test_the_fast_path_threshold_is_checked(tiny_knn):
     with pytest.raises(InputError, match=r"fast_variation must be in \[0, 1/3\]"):
-        predict.predict_normals(tiny_knn, _plane_with_a_bump(500), fast_variation=0.5)
+        _predict(tiny_knn, _plane_with_a_bump(500), None, "inference.fast_variation=0.5")
 
 
 def test_surface_variation_is_zero_on_a_plane_and_one_third_for_isotropic_noise():
@@ -83,10 +94,10 @@ def _noisy_plane_with_a_ridge(n=8000, seed=0):
 def test_the_wide_tier_takes_noisy_flat_points_with_their_wide_pca_normal(tiny_knn):
     pts = _noisy_plane_with_a_ridge()
     query = np.arange(0, len(pts), 4)
-    full = predict.predict_normals(tiny_knn, pts, query, fast_variation=0.0)
-    summary = {}
-    fast = predict.predict_normals(tiny_knn, pts, query, fast_variation=0.01,
-                                   wide_variation=0.01, summary=summary)
+    full = _predict(tiny_knn, pts, query, *NO_TIERS).normals
+    result = _predict(tiny_knn, pts, query, "inference.fast_variation=0.01",
+                      "inference.wide_variation=0.01")
+    fast, summary = result.normals, result.summary
     small_pca, small = baselines.pca_with_variation(pts, query, k=16)
     wide_pca, wide = baselines.pca_with_variation(
         pts, query, k=tiny_knn.config.inference.wide_neighbours)
@@ -111,29 +122,28 @@ def test_the_wide_tier_takes_noisy_flat_points_with_their_wide_pca_normal(tiny_k
     assert rest[crease].mean() > 0.9
     # the stages are independent: a fast_variation of 0 leaves the wide one on its own, a
     # wide_variation of 0 the small one
-    summary = {}
-    alone = predict.predict_normals(tiny_knn, pts, query, fast_variation=0.0,
-                                    wide_variation=0.01, summary=summary)
+    result = _predict(tiny_knn, pts, query, "inference.fast_variation=0.0",
+                      "inference.wide_variation=0.01")
+    alone, summary = result.normals, result.summary
     assert summary["fast_tiers"] == [[512, 0.01]]
     assert summary["fast_shares"] == pytest.approx([(wide < 0.01).mean()])
     np.testing.assert_array_equal(alone[wide < 0.01], wide_pca[wide < 0.01])
-    summary = {}
-    predict.predict_normals(tiny_knn, pts, query, fast_variation=0.01, wide_variation=0.0,
-                            summary=summary)
+    summary = _predict(tiny_knn, pts, query, "inference.fast_variation=0.01",
+                       "inference.wide_variation=0.0").summary
     assert summary["fast_shares"] == pytest.approx([first.mean()])
 
 
 def test_the_wide_tier_is_dropped_on_clouds_smaller_than_its_neighbourhood(tiny_knn):
     pts = _noisy_plane_with_a_ridge(200)
-    summary = {}
-    out = predict.predict_normals(tiny_knn, pts, fast_variation=0.01, wide_variation=0.3,
-                                  summary=summary)
+    result = _predict(tiny_knn, pts, None, "inference.fast_variation=0.01",
+                      "inference.wide_variation=0.3")
+    out, summary = result.normals, result.summary
     assert len(summary["fast_shares"]) == 1 and np.isfinite(out).all()
 
 
 def test_the_wide_threshold_is_checked(tiny_knn):
     with pytest.raises(InputError, match=r"wide_variation must be in \[0, 1/3\]"):
-        predict.predict_normals(tiny_knn, _plane_with_a_bump(500), wide_variation=-0.1)
+        _predict(tiny_knn, _plane_with_a_bump(500), None, "inference.wide_variation=-0.1")
     with pytest.raises(Exception, match=r"inference.wide_variation must be in \[0, 1/3\]"):
         from jaxnormals import config
         config.validate(dataclasses.replace(tiny_knn.config, inference=dataclasses.replace(
@@ -171,8 +181,6 @@ def _mostly_noisy_plane(n, clean_share, seed=0):
 
 
 def test_a_tier_is_skipped_when_its_probe_finds_almost_nothing_flat(monkeypatch):
-    from jaxnormals.inference import clouds, stages
-
     n = stages.TIER_PROBE_FROM + 5000
     pts, clean = _mostly_noisy_plane(n, clean_share=0.004)
     query = np.arange(n)
@@ -184,25 +192,23 @@ def test_a_tier_is_skipped_when_its_probe_finds_almost_nothing_flat(monkeypatch)
     monkeypatch.setattr(baselines, "pca_with_variation",
                         lambda p, q, **kw: rows.append(len(q)) or real(p, q, **kw))
     out = np.zeros((n, 3), np.float32)
-    taken, counts = clouds.classical_tiers(pts, query, [(16, 0.016)], out)
+    taken, counts = stages.run_tiers(pts, query, [(16, 0.016)], out)
     assert counts == [0] and not taken.any() and not out.any()
     assert rows == [stages.TIER_PROBE]   # the probe only, no pass over every point
 
 
 def test_a_tier_whose_probe_finds_flat_points_runs_the_full_rule():
-    from jaxnormals.inference import clouds, stages
-
     n = stages.TIER_PROBE_FROM + 5000
     pts, clean = _mostly_noisy_plane(n, clean_share=0.2)
     query = np.arange(n)
     pca, variation = baselines.pca_with_variation(pts, query, k=16)
     out = np.zeros((n, 3), np.float32)
-    taken, counts = clouds.classical_tiers(pts, query, [(16, 0.016)], out)
+    taken, counts = stages.run_tiers(pts, query, [(16, 0.016)], out)
     np.testing.assert_array_equal(taken, variation < 0.016)
     assert counts == [int(taken.sum())] and taken[clean].mean() > 0.9
     np.testing.assert_array_equal(out[taken], pca[taken])
     # a small query is never probed: the full rule, even where almost nothing is flat
     small, small_clean = _mostly_noisy_plane(20_000, clean_share=0.004)
-    taken, _ = clouds.classical_tiers(small, np.arange(20_000), [(16, 0.016)],
-                                      np.zeros((20_000, 3), np.float32))
+    taken, _ = stages.run_tiers(small, np.arange(20_000), [(16, 0.016)],
+                                np.zeros((20_000, 3), np.float32))
     assert taken[small_clean].mean() > 0.9

@@ -10,8 +10,17 @@ import pytest
 from jaxnormals import inference
 from jaxnormals.errors import CheckpointError, InputError
 from jaxnormals.inference import average_models, load_model, random_model
+from jaxnormals.options import PredictOptions
 from jaxnormals.predict import estimate_normals
 from tests.conftest import unit_sphere as _sphere
+
+
+def _normals(model, points, query=None, *settings: str, **options) -> np.ndarray:
+    """`inference.cloud_normals`'s normals at `query` (None: every point), with
+    ``PredictOptions(settings=settings, **options)`` (settings: ``inference.FIELD=VALUE``)."""
+    return inference.cloud_normals(model, points,
+                                   PredictOptions(settings=settings, **options),
+                                   query_indices=query).normals
 
 
 def test_export_then_load_model_restores_the_variables(tiny, exported):
@@ -20,8 +29,7 @@ def test_export_then_load_model_restores_the_variables(tiny, exported):
     same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), tiny.variables, back.variables)
     assert all(jax.tree.leaves(same))
     pts = _sphere(500)
-    np.testing.assert_array_equal(inference.predict_normals(back, pts),
-                                  inference.predict_normals(tiny, pts))
+    np.testing.assert_array_equal(_normals(back, pts), _normals(tiny, pts))
 
 
 def test_resolve_model_accepts_a_model_or_a_path(tiny, exported):
@@ -43,12 +51,13 @@ def test_chunks_and_batch_sizes_give_the_same_normals(tiny):
     # A 200k-point cloud; a strided query keeps the test fast (the full query: slow test).
     pts = _sphere(200_000, seed=1)
     query = np.arange(0, pts.shape[0], 67)
-    one_go = inference.predict_normals(tiny, pts, query, chunk_size=None, batch_size=256)
-    chunked = inference.predict_normals(tiny, pts, query, chunk_size=1000, batch_size=256)
+    one_go = _normals(tiny, pts, query, batch_size=256)  # the model's chunk: the whole query
+    assert tiny.config.inference.chunk_size >= query.size
+    chunked = _normals(tiny, pts, query, "inference.chunk_size=1000", batch_size=256)
     np.testing.assert_array_equal(chunked, one_go)
-    other_batch = inference.predict_normals(tiny, pts, query, chunk_size=300, batch_size=100)
+    other_batch = _normals(tiny, pts, query, "inference.chunk_size=300", batch_size=100)
     np.testing.assert_allclose(other_batch, one_go, atol=1e-6)
-    reseeded = inference.predict_normals(tiny, pts, query, seed=1)
+    reseeded = _normals(tiny, pts, query, seed=1)
     assert np.abs(reseeded - one_go).max() > 1e-3  # the seed does drive the patches
     np.testing.assert_allclose(np.linalg.norm(one_go, axis=1), 1.0, atol=1e-5)
 
@@ -56,8 +65,8 @@ def test_chunks_and_batch_sizes_give_the_same_normals(tiny):
 @pytest.mark.slow
 def test_full_200k_cloud_in_chunks_equals_one_go(tiny):
     pts = _sphere(200_000, seed=1)
-    one_go = inference.predict_normals(tiny, pts, chunk_size=None)
-    chunked = inference.predict_normals(tiny, pts, chunk_size=30_000)
+    one_go = _normals(tiny, pts, None, "inference.chunk_size=200000")
+    chunked = _normals(tiny, pts, None, "inference.chunk_size=30000")
     np.testing.assert_array_equal(chunked, one_go)
 
 
@@ -81,29 +90,29 @@ def test_batches_are_fixed_size_and_cover_the_query(tiny):
 
 
 def test_predict_cloud_is_independent_of_batch_size_and_split(tiny):
-    from jaxnormals.inference import BLOCK, predict
+    from jaxnormals.inference import BLOCK, run_network
 
     pts = _sphere(5000, seed=5)
     query = np.random.default_rng(6).permutation(5000)[:1000]
-    ref = predict(tiny, pts, query, batch_size=256, seed=3, normals=pts)
+    ref = run_network(tiny, pts, query, batch_size=256, seed=3, normals=pts)
     for batch_size in (1000, 77, 128):
-        other = predict(tiny, pts, query, batch_size=batch_size, seed=3, normals=pts)
+        other = run_network(tiny, pts, query, batch_size=batch_size, seed=3, normals=pts)
         np.testing.assert_array_equal(other.plane_labels, ref.plane_labels)  # same patches
         np.testing.assert_allclose(other.normals, ref.normals, atol=1e-6)
         np.testing.assert_allclose(other.point_logits, ref.point_logits, atol=1e-5)
         np.testing.assert_array_equal(other.selected_scale, ref.selected_scale)
     # Split at a block boundary, the second part told its first block: the same result.
     cut = 3 * BLOCK
-    head = predict(tiny, pts, query[:cut], seed=3, normals=pts)
-    tail = predict(tiny, pts, query[cut:], seed=3, normals=pts, block_start=3)
+    head = run_network(tiny, pts, query[:cut], seed=3, normals=pts)
+    tail = run_network(tiny, pts, query[cut:], seed=3, normals=pts, block_start=3)
     np.testing.assert_array_equal(np.r_[head.plane_labels, tail.plane_labels],
                                   ref.plane_labels)
     np.testing.assert_allclose(np.r_[head.normals, tail.normals], ref.normals, atol=1e-6)
     # ... and without block_start the tail's patches differ (the block seeds matter).
-    wrong = predict(tiny, pts, query[cut:], seed=3, normals=pts)
+    wrong = run_network(tiny, pts, query[cut:], seed=3, normals=pts)
     assert not np.array_equal(wrong.plane_labels, tail.plane_labels)
     assert ref.point_logits.shape == (1000, 1, tiny.config.model.num_points)
-    no_gt = predict(tiny, pts, query, seed=3)
+    no_gt = run_network(tiny, pts, query, seed=3)
     assert no_gt.point_logits is None and no_gt.plane_labels is None
     np.testing.assert_allclose(no_gt.normals, ref.normals, atol=1e-6)
 
@@ -111,11 +120,11 @@ def test_predict_cloud_is_independent_of_batch_size_and_split(tiny):
 def test_fewer_points_than_a_patch_still_work(tiny):
     rng = np.random.default_rng(2)
     pts = np.c_[rng.uniform(-1, 1, size=(10, 2)), np.zeros(10)]  # 10 < K = 64
-    out = inference.predict_normals(tiny, pts)
+    out = _normals(tiny, pts)
     assert out.shape == (10, 3) and np.isfinite(out).all()
     # Three far-apart points: every ball holds only its centre -> the PCA fallback, which
     # for three points is the normal of their plane x + y + z = 1.
-    three = inference.predict_normals(tiny, np.eye(3))
+    three = _normals(tiny, np.eye(3))
     np.testing.assert_allclose(np.abs(three), np.full((3, 3), 1 / np.sqrt(3)), atol=1e-5)
 
 
@@ -129,17 +138,46 @@ def test_fewer_points_than_a_patch_still_work(tiny):
 ])
 def test_bad_clouds_give_clear_errors(tiny, points, match):
     with pytest.raises(InputError, match=match):
-        inference.predict_normals(tiny, points, name="cloud.xyz")
+        inference.cloud_normals(tiny, points, name="cloud.xyz")
+
+
+def test_one_prediction_checks_the_cloud_once(tiny, tiny_knn, monkeypatch):
+    """`cloud_normals` checks the cloud and hands the checked points to its sampler, which
+    does not check them again (each check is a pass over the whole cloud)."""
+    from jaxnormals import baselines, checks
+    from jaxnormals.inference import stages
+    from jaxnormals.sampling import patches
+
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(kwargs)
+        return checks.check_cloud(*args, **kwargs)
+
+    for module in (stages, patches, baselines):
+        monkeypatch.setattr(module, "check_cloud", counted)
+    pts = _sphere(2000)  # dense enough that no ball is empty (no PCA fallback)
+    for model, options in ((tiny, PredictOptions()), (tiny_knn, PredictOptions()),
+                           (tiny, PredictOptions(neighbourhood="radius:0.2"))):
+        calls.clear()
+        inference.cloud_normals(model, pts, options)
+        assert len(calls) == 1 and calls[0].get("plane"), (model.name, options, calls)
+    # a sampler made on its own still checks its cloud
+    calls.clear()
+    with pytest.raises(InputError, match="zero extent"):
+        tiny.sampler(np.ones((50, 3)))
+    assert len(calls) == 1
 
 
 def test_bad_arguments(tiny):
     pts = _sphere(100)
-    for kwargs, match in [({"batch_size": 0}, "batch_size"), ({"seed": -1}, "seed"),
-                          ({"chunk_size": 0}, "chunk_size")]:
+    for settings, options, match in [((), {"batch_size": 0}, "batch_size"),
+                                     ((), {"seed": -1}, "seed"),
+                                     (("inference.chunk_size=0",), {}, "chunk_size")]:
         with pytest.raises(InputError, match=match):
-            inference.predict_normals(tiny, pts, **kwargs)
+            _normals(tiny, pts, None, *settings, **options)
     with pytest.raises(InputError, match="query_indices"):
-        inference.predict_normals(tiny, pts, np.zeros(0, dtype=int))
+        _normals(tiny, pts, np.zeros(0, dtype=int))
 
 
 def test_average_models_is_the_leafwise_mean(tiny):
@@ -157,8 +195,8 @@ def test_average_models_is_the_leafwise_mean(tiny):
                                                      strict=True))
     # The average of a model with itself predicts exactly what the model does.
     pts = _sphere(400)
-    np.testing.assert_array_equal(inference.predict_normals(average_models([tiny, tiny]), pts),
-                                  inference.predict_normals(tiny, pts))
+    np.testing.assert_array_equal(_normals(average_models([tiny, tiny]), pts),
+                                  _normals(tiny, pts))
 
 
 def test_average_models_refuses_other_architectures_and_radii(tiny):
@@ -186,14 +224,15 @@ def test_fast_bf16_reads_the_platform_and_the_cpu_flags():
 
 
 def test_the_compute_dtype_reaches_the_network(tiny, monkeypatch):
-    from jaxnormals.inference import Model, compute_dtype, predict_normals
+    from jaxnormals.inference import Model, compute_dtype
     from jaxnormals.inference import prediction as prediction_module
 
     points = _sphere(3000)
     query = np.arange(0, 3000, 7)
-    model_dtype = predict_normals(tiny, points, query, fast_variation=0.0)
-    f32 = predict_normals(tiny, points, query, fast_variation=0.0, dtype="float32")
-    bf16 = predict_normals(tiny, points, query, fast_variation=0.0, dtype="bfloat16")
+    no_tiers = ("inference.fast_variation=0.0", "inference.wide_variation=0.0")
+    model_dtype = _normals(tiny, points, query, *no_tiers)
+    f32 = _normals(tiny, points, query, *no_tiers, dtype="float32")
+    bf16 = _normals(tiny, points, query, *no_tiers, dtype="bfloat16")
     np.testing.assert_array_equal(model_dtype, f32)            # tiny's model.dtype
     cos = np.abs(np.sum(f32.astype(np.float64) * bf16, axis=1))
     assert not np.array_equal(f32, bf16) and np.degrees(np.arccos(np.clip(cos, 0, 1))).mean() < 2
@@ -204,9 +243,9 @@ def test_the_compute_dtype_reaches_the_network(tiny, monkeypatch):
         monkeypatch.setattr(prediction_module, "fast_bf16", lambda fast=fast: fast)
         assert compute_dtype(auto) == ("bfloat16" if fast else "float32")
         np.testing.assert_array_equal(
-            predict_normals(auto, points, query, fast_variation=0.0), expected)
+            _normals(auto, points, query, *no_tiers), expected)
     with pytest.raises(InputError, match="dtype must be one of"):
-        predict_normals(tiny, points, query, dtype="half")
+        _normals(tiny, points, query, dtype="half")
 
 
 def test_inference_dtype_is_checked_in_configs_and_files(tmp_path):

@@ -1,6 +1,6 @@
-"""`inference.predict` and `estimate_normals` on degenerate clouds (unit normals or a clear
-error), at isolated points (a unit normal), and on scaled and translated clouds (the same
-normals: patch radii are fractions of the bounding-box diagonal).
+"""`inference.run_network` and `estimate_normals` on degenerate clouds (unit normals or a
+clear error), at isolated points (a unit normal), and on scaled and translated clouds (the
+same normals: patch radii are fractions of the bounding-box diagonal).
 
 The model is the session's untrained `tiny` (configs/tiny.py, K = 64, one scale): its
 normals are arbitrary but must be finite unit vectors. test_sampling holds the sampler's
@@ -55,7 +55,7 @@ def test_degenerate_clouds_give_unit_normals_or_a_clear_error(tiny, case):
     points = DEGENERATE[case]()
     n = points.shape[0]
     try:
-        pred = inference.predict(tiny, points, batch_size=BATCH, name=case)
+        pred = inference.run_network(tiny, points, batch_size=BATCH, name=case)
     except InputError as exc:
         assert case in ("all_equal", "two_points"), exc
         if case == "two_points":
@@ -75,11 +75,11 @@ def test_isolated_point_gets_a_unit_normal(tiny):
     for case in ("far_outlier", "smaller_than_a_patch"):
         points = DEGENERATE[case]()
         assert isolated(points, tiny.config.model.scales[0]).any()
-        pred = inference.predict(tiny, points, batch_size=BATCH)
+        pred = inference.run_network(tiny, points, batch_size=BATCH)
         assert_unit(pred.normals, points.shape[0])
     # Two points span no plane: a clear error, not a made-up normal.
     with pytest.raises(InputError, match="at least 3 points"):
-        inference.predict(tiny, DEGENERATE["two_points"](), batch_size=BATCH)
+        inference.run_network(tiny, DEGENERATE["two_points"](), batch_size=BATCH)
 
 
 def _on_a_grid(points: np.ndarray) -> np.ndarray:
@@ -109,8 +109,8 @@ def test_scaled_and_translated_cloud_gives_the_same_normals(tiny, cloud):
     moved = 1024.0 * points + np.array([123.0, -4567.0, 89.0])
     lonely = isolated(points, tiny.config.model.scales[0])
     np.testing.assert_array_equal(lonely, isolated(moved, tiny.config.model.scales[0]))
-    a = inference.predict(tiny, points, batch_size=BATCH, seed=5).normals
-    b = inference.predict(tiny, moved, batch_size=BATCH, seed=5).normals
+    a = inference.run_network(tiny, points, batch_size=BATCH, seed=5).normals
+    b = inference.run_network(tiny, moved, batch_size=BATCH, seed=5).normals
     assert_unit(a, len(points))
     np.testing.assert_array_equal(a[~lonely], b[~lonely])
     a = predict.estimate_normals(points, model=tiny, batch_size=BATCH, seed=5)

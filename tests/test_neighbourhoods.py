@@ -6,13 +6,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxnormals import predict
 from jaxnormals.config import Config, ConfigError, knn_neighbour_counts, load_preset, validate
 from jaxnormals.errors import InputError
-from jaxnormals.inference import Model, random_model
+from jaxnormals.inference import (
+    Model,
+    cloud_normals,
+    load_default_model,
+    random_model,
+    run_network,
+)
+from jaxnormals.options import PredictOptions
 from jaxnormals.sampling import PatchSampler
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def _summary(model: Model, points, query=None, **options) -> dict:
+    """The summary of `cloud_normals` with ``PredictOptions(**options)``."""
+    return cloud_normals(model, points, PredictOptions(**options), query_indices=query).summary
 
 
 def _knn(model: Model, **fields) -> Model:
@@ -94,56 +105,54 @@ def test_far_stray_points_leave_the_other_normals_unchanged(tiny_knn):
     pts, _ = _noisy_sphere(4000, 0.003)
     far = np.random.default_rng(3).standard_normal((20, 3)) * 100
     query = np.arange(1000)
-    ref = predict.predict_normals(tiny_knn, pts, query)
-    with_strays = predict.predict_normals(tiny_knn, np.concatenate([pts, far]), query)
+    ref = cloud_normals(tiny_knn, pts, query_indices=query).normals
+    with_strays = cloud_normals(tiny_knn, np.concatenate([pts, far]), query_indices=query).normals
     np.testing.assert_array_equal(with_strays, ref)  # the same patches, so the same bits
 
 
 def test_rescaled_or_translated_clouds_get_the_same_normals(tiny_knn):
     pts, _ = _noisy_sphere(4000, 0.003)
     query = np.arange(0, 4000, 5)
-    ref = predict.predict_normals(tiny_knn, pts, query)
+    ref = cloud_normals(tiny_knn, pts, query_indices=query).normals
     for moved in (pts * 1000.0, pts * 1e-3, pts + 1e5, pts * 37.0 - 250.0):
-        assert _angles(ref, predict.predict_normals(tiny_knn, moved, query)).max() < 0.05
+        moved_normals = cloud_normals(tiny_knn, moved, query_indices=query).normals
+        assert _angles(ref, moved_normals).max() < 0.05
 
 
 def test_a_noisy_10k_sphere_gets_normals_within_a_few_degrees():
     pts, truth = _noisy_sphere(10_000, 0.005)
     query = np.arange(0, 10_000, 10)
     # the shipped network with knn patches (its own rule once the shipped model is knn)
-    normals = predict.predict_normals(predict.load_default_model(), pts, query, neighbours=256)
+    normals = cloud_normals(load_default_model(), pts, PredictOptions(neighbourhood="knn:256"),
+                            query_indices=query).normals
     rmse = np.sqrt(np.mean(_angles(normals, truth[query]) ** 2))
     assert rmse < 4.0, rmse
 
 
 def test_the_neighbourhood_overrides_and_summary(tiny_knn):
     pts, _ = _noisy_sphere(4000, 0.0)
-    summary = {}
-    predict.predict_normals(tiny_knn, pts, np.arange(200), summary=summary)
+    summary = _summary(tiny_knn, pts, np.arange(200))
     assert summary["rule"] == "knn 48" and summary["points"] == [48]
     assert summary["warnings"] == []
-    summary = {}
-    predict.predict_normals(tiny_knn, pts, np.arange(200), radius=0.2, summary=summary)
+    summary = _summary(tiny_knn, pts, np.arange(200), neighbourhood="radius:0.2")
     assert summary["rule"].startswith("radius ") and np.isclose(summary["radii"][0], 0.2)
-    summary = {}
-    predict.predict_normals(tiny_knn, pts, np.arange(200), neighbours=100, summary=summary)
+    summary = _summary(tiny_knn, pts, np.arange(200), neighbourhood="knn:100")
     assert summary["rule"] == "knn 100"
     # a radius that holds a handful of points warns and says what to do
-    summary = {}
-    predict.predict_normals(tiny_knn, pts, np.arange(200), radius=0.02, summary=summary)
+    summary = _summary(tiny_knn, pts, np.arange(200), neighbourhood="radius:0.02")
     assert any("too sparse" in w and "radius:R" in w for w in summary["warnings"])
     with pytest.raises(InputError, match="radius:R needs a finite R > 0"):
-        predict.predict_normals(tiny_knn, pts, radius=-1.0)
+        _summary(tiny_knn, pts, neighbourhood="radius:-1.0")
     with pytest.raises(InputError, match="knn:K needs an integer K >= 3"):
-        predict.predict_normals(tiny_knn, pts, neighbours=2)
+        _summary(tiny_knn, pts, neighbourhood="knn:2")
+    # one neighbourhood is one value; the sampler refuses a radius and a count together
     with pytest.raises(InputError, match="not both"):
-        predict.predict_normals(tiny_knn, pts, radius=0.1, neighbours=50)
+        tiny_knn.sampler(pts, radius=0.1, neighbours=50)
 
 
 def test_a_small_cloud_warns_that_patches_span_it(tiny_knn):
     pts, _ = _noisy_sphere(200, 0.0)
-    summary = {}
-    predict.predict_normals(tiny_knn, pts, summary=summary)
+    summary = _summary(tiny_knn, pts)
     assert any("only 200 points" in w for w in summary["warnings"])
 
 
@@ -207,18 +216,17 @@ def test_prediction_on_distinct_points_equals_the_network_on_tiled_patches():
 
 
 def test_knn_prediction_in_tree_order_returns_each_row_at_its_query_position(tiny_knn):
-    # predict cuts knn patches in the tree's spatial order and puts the rows back: row i
-    # must be the network's output on query[i]'s own patch, whatever the query order.
+    # run_network cuts knn patches in the tree's spatial order and puts the rows back: row
+    # i must be the network's output on query[i]'s own patch, whatever the query order.
     from jaxnormals import nets
-    from jaxnormals.inference import predict as predict_rows
 
     pts, _ = _noisy_sphere(4000, 0.002)
     query = np.random.default_rng(7).permutation(4000)[:300]
     sampler = tiny_knn.sampler(pts)
-    pred = predict_rows(tiny_knn, pts, query, sampler=sampler, seed=3, keep_patches=True)
+    pred = run_network(tiny_knn, pts, query, sampler=sampler, seed=3, keep_patches=True)
     patches = sampler.patches(query, np.random.default_rng(3))
     np.testing.assert_array_equal(pred.patches, patches)
     normals, _ = nets.apply(tiny_knn.variables, patches, config=tiny_knn.config.model)
     assert _angles(pred.normals, normals).max() < 1e-3
-    reversed_ = predict_rows(tiny_knn, pts, query[::-1], sampler=sampler, seed=3)
+    reversed_ = run_network(tiny_knn, pts, query[::-1], sampler=sampler, seed=3)
     np.testing.assert_array_equal(reversed_.normals[::-1], pred.normals)

@@ -18,7 +18,7 @@ def test_estimate_normals_composes_prediction_and_orientation(tiny, exported):
     pts = _sphere(2000, seed=3)
     raw = predict.estimate_normals(pts, model=tiny)
     assert raw.dtype == np.float32 and raw.shape == (2000, 3)
-    np.testing.assert_array_equal(raw, predict.predict_normals(tiny, pts))
+    np.testing.assert_array_equal(raw, inference.cloud_normals(tiny, pts).normals)
     np.testing.assert_array_equal(predict.estimate_normals(pts, model=str(exported),
                                                            orient=True),
                                   orient_mst(pts, raw))
@@ -83,9 +83,13 @@ def test_exact_preset_is_the_network_at_every_point(tiny_knn):
                                                        return_sources=True)
     assert set(sources.tolist()) == {names.index("network")}
     np.testing.assert_array_equal(normals, inference.run_network(model, pts).normals)
-    # ... as the old spelling with every tier off gave; balanced runs the model's stages.
-    np.testing.assert_array_equal(normals, predict.predict_normals(
-        model, pts, fast_variation=0.0, share_angle=0.0))
+    # ... as every classical stage turned off by its setting gives; balanced runs the
+    # model's stages.
+    every_stage_off = PredictOptions(settings=("inference.fast_variation=0.0",
+                                               "inference.wide_variation=0.0",
+                                               "inference.share_angle=0.0"))
+    np.testing.assert_array_equal(
+        normals, inference.cloud_normals(model, pts, every_stage_off).normals)
     _, sources, _ = predict.estimate_normals(pts, model=model, return_sources=True)
     assert len(set(sources.tolist())) == 3
 
@@ -189,7 +193,7 @@ def test_shipped_model_on_a_sphere_and_a_cube():
     rng = np.random.default_rng(0)
     sphere = _sphere(50_000)
     q = rng.choice(sphere.shape[0], 2000, replace=False)
-    err = _angles(predict.predict_normals(model, sphere, q), sphere[q])
+    err = _angles(inference.cloud_normals(model, sphere, query_indices=q).normals, sphere[q])
     assert np.median(err) < 3.0 and np.percentile(err, 90) < 6.0, (np.median(err), err.mean())
     # Cube [-1, 1]^3 surface: the six face normals; only points away from the edges count.
     face = rng.integers(0, 6, 60_000)
@@ -201,7 +205,7 @@ def test_shipped_model_on_a_sphere_and_a_cube():
     radius = max(model.scales) * np.sqrt(12)  # patch radius: scale * bbox diagonal
     inner = np.abs(np.where(truth != 0, 0, cube)).max(axis=1) < 1 - 1.2 * radius
     q = rng.choice(np.flatnonzero(inner), 2000, replace=False)
-    err = _angles(predict.predict_normals(model, cube, q), truth[q])
+    err = _angles(inference.cloud_normals(model, cube, query_indices=q).normals, truth[q])
     assert np.median(err) < 3.0 and np.percentile(err, 90) < 6.0, (np.median(err), err.mean())
     # The whole pipeline with orientation, on a smaller sphere (every point is predicted).
     small = _sphere(6_000)

@@ -14,7 +14,7 @@ import pytest
 from jaxnormals import nets, netsize
 from jaxnormals.config import Config, ConfigError, ModelConfig, from_dict, to_dict, validate
 from jaxnormals.geometry import weighted_plane_normal
-from jaxnormals.inference import Model, predict
+from jaxnormals.inference import Model, run_network
 from jaxnormals.losses import multitask_loss
 from tests.conftest import plane_patches, tiny_model_config
 
@@ -97,7 +97,7 @@ def test_inference_computes_the_training_function(options):
 
 @pytest.mark.parametrize("options", [FIT, FIT_RESIDUAL], ids=["fit", "fit-residual"])
 def test_the_prediction_loop_gives_the_networks_normals(options, tiny):
-    """`inference.predict` (knn patches of 16 points tiled to K = 64, which inference runs
+    """`inference.run_network` (knn patches of 16 points tiled to K = 64, which inference runs
     on the 16 distinct points; jit; batches) against `nets.apply` on the same patches."""
     mc = dataclasses.replace(tiny.config.model, neighbourhood="knn", neighbours=(16,),
                              pca_frame=True, **options)
@@ -109,7 +109,7 @@ def test_the_prediction_loop_gives_the_networks_normals(options, tiny):
     points = (xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
               + 0.01 * rng.normal(size=(1500, 3))).astype(np.float32)
     query = rng.choice(1500, 100, replace=False)
-    pred = predict(model, points, query, batch_size=32, keep_patches=True)
+    pred = run_network(model, points, query, batch_size=32, keep_patches=True)
     assert model.sampler(points).distinct_points == (16,)
     direct, _ = nets.apply(model.variables, jnp.asarray(pred.patches), config=mc)
     np.testing.assert_allclose(pred.normals, direct, atol=1e-5)

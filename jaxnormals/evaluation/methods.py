@@ -271,7 +271,7 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
                  batch_size: int = 64, seed: int = 0) -> Method:
     """A trained (or random) :class:`jaxnormals.inference.Model` as a method.
 
-    Predictions come from ``jaxnormals.inference.predict``; the cloud's ground-truth
+    Predictions come from ``jaxnormals.inference.run_network``; the cloud's ground-truth
     normals are passed along (when it has them and M <= ``MAX_PLANE_POINTS``) so that the
     LPFC labels and point logits come back for the plane-classification accuracy.
 
@@ -295,8 +295,8 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         gt = ec.cloud.normals
         if gt is not None and ec.query_indices.size > MAX_PLANE_POINTS:
             gt = None
-        pred = inference.predict(model, ec.cloud.points, ec.query_indices, normals=gt,
-                                 batch_size=batch_size, seed=seed, name=ec.cloud.name)
+        pred = inference.run_network(model, ec.cloud.points, ec.query_indices, normals=gt,
+                                     batch_size=batch_size, seed=seed, name=ec.cloud.name)
         return MethodOutput(normals=pred.normals, selected_scale=pred.selected_scale,
                             point_logits=pred.point_logits, plane_labels=pred.plane_labels)
 
@@ -304,9 +304,9 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         s = 0  # the smallest radius, where the main plane matters most
         centres = plane_centres(ec, radius=mc.scales[s], theta=thetas_of(model.config)[s],
                                 count=count, seed=pseed)
-        pred = inference.predict(model, ec.cloud.points, centres, normals=ec.cloud.normals,
-                                 batch_size=batch_size, seed=pseed, keep_patches=True,
-                                 name=ec.cloud.name)
+        pred = inference.run_network(model, ec.cloud.points, centres,
+                                     normals=ec.cloud.normals, batch_size=batch_size,
+                                     seed=pseed, keep_patches=True, name=ec.cloud.name)
         return (pred.patches[:, s], pred.point_logits[:, s] > 0, pred.plane_labels[:, s] > 0.5,
                 float(mc.scales[s]))
 

@@ -9,17 +9,15 @@
 
 Three names, three levels: `cloud_normals` is the whole-cloud prediction (the stages: flat
 PCA, the shared tier, the network; checks, neighbourhood, summary); `run_network` is the
-batched network loop it calls (evaluation and training's validation call it directly;
-`predict` is its older name); the file command is `jaxnormals.predict.write_normals`.
+batched network loop it calls (evaluation and training's validation call it directly); the
+file command is `jaxnormals.predict.write_normals`.
 
     models       Model and its life: load, export, the shipped weights, averages, radii
     prediction   Prediction, block_batches, run_network (the network over patches, by blocks)
     stages       cloud_normals and its stages, neighbourhood_summary, the source names
     sharing      the shared tier: the network at anchors, their agreeing mean between
-    clouds       predict_normals, the older keyword form of cloud_normals
 """
 
-from jaxnormals.inference.clouds import classical_tiers, fast_path_tiers, predict_normals
 from jaxnormals.inference.models import (
     DEFAULT_MODEL,
     Model,
@@ -43,7 +41,6 @@ from jaxnormals.inference.prediction import (
     compute_dtype,
     fast_bf16,
     inference_chunk,
-    predict,
     run_network,
 )
 from jaxnormals.inference.stages import (
@@ -69,19 +66,15 @@ __all__ = [
     "at_radii",
     "average_models",
     "block_batches",
-    "classical_tiers",
     "cloud_normals",
     "compute_dtype",
     "default_model_path",
     "export_model",
     "fast_bf16",
-    "fast_path_tiers",
     "inference_chunk",
     "load_default_model",
     "load_model",
     "neighbourhood_summary",
-    "predict",
-    "predict_normals",
     "random_model",
     "resolve_model",
     "run_network",

@@ -38,12 +38,13 @@ class Model:
 
     def sampler(self, points: np.ndarray, normals: np.ndarray | None = None, *,
                 radius: float | None = None, neighbours: int | None = None,
-                name: str | os.PathLike | None = None) -> PatchSampler:
+                name: str | os.PathLike | None = None, checked: bool = False) -> PatchSampler:
         """This model's `PatchSampler` of a cloud: its scales, K, LPFC thresholds and
         neighbourhood rule, or the rule that `radius` or `neighbours` give the first scale
-        (see `PatchSampler.for_model`)."""
+        (see `PatchSampler.for_model`). With `checked`, `points` and `normals` are already
+        those returned by `checks.check_cloud` and are not checked again."""
         return PatchSampler.for_model(self.config, points, normals, radius=radius,
-                                      neighbours=neighbours, name=name)
+                                      neighbours=neighbours, name=name, checked=checked)
 
 
 def random_model(config: Config, *, seed: int = 0, name: str = "random") -> Model:

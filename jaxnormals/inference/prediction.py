@@ -1,6 +1,6 @@
 """The batched network loop, `run_network`: a model, a cloud and query points in, a
 `Prediction` out (the network at every query point; `stages.cloud_normals` is the
-whole-cloud prediction around it). `predict` is its older name.
+whole-cloud prediction around it).
 
 Reproducibility: the query is cut into blocks of ``BLOCK`` consecutive positions and block
 ``b`` draws its random patch subsets from ``np.random.default_rng([seed, b])``, so the result
@@ -45,7 +45,7 @@ BLOCK = 128
 # chunks (the figures: bench/README.md, "Figures behind constants").
 INFERENCE_CHUNK = 8
 CHUNK_FROM_WIDTH = 512
-# Neighbours of the PCA normal used at isolated points (see `predict`).
+# Neighbours of the PCA normal used at isolated points (see `run_network`).
 FALLBACK_NEIGHBOURS = 10
 # /proc/cpuinfo flags of CPUs whose bf16 matmuls XLA runs fast (AMX tiles, AVX512-BF16).
 FAST_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -53,7 +53,7 @@ FAST_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 
 @struct.dataclass
 class Prediction:
-    """Per-query-point outputs of `predict` (a pytree: the jitted network returns one).
+    """Per-query-point outputs of `run_network` (a pytree: the jitted network returns one).
 
     Attributes:
       normals: (M, 3) float32 unit normals (unoriented).
@@ -108,7 +108,7 @@ def compute_dtype(model: Model, dtype: str | None = None) -> str:
 
 
 def inference_chunk(model_config) -> int | None:
-    """The chunk_size `predict` uses for a model: INFERENCE_CHUNK for wide ones."""
+    """The chunk_size `run_network` uses for a model: INFERENCE_CHUNK for wide ones."""
     widest = max(model_config.stn_point_widths[-1], model_config.point_widths_2[-1])
     return INFERENCE_CHUNK if widest >= CHUNK_FROM_WIDTH else None
 
@@ -195,12 +195,12 @@ def block_batches(sampler: PatchSampler, query: np.ndarray, *, batch_size: int, 
 
 
 def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | None = None, *,
-            normals: np.ndarray | None = None, batch_size: int = DEFAULT_BATCH_SIZE,
-            seed: int = 0, keep_patches: bool = False, progress: bool | tqdm = False,
-            name: str | None = None, block_start: int = 0,
-            sampler: PatchSampler | None = None,
-            devices: Sequence[jax.Device] | None = None, dtype: str | None = None
-            ) -> Prediction:
+                normals: np.ndarray | None = None, batch_size: int = DEFAULT_BATCH_SIZE,
+                seed: int = 0, keep_patches: bool = False, progress: bool | tqdm = False,
+                name: str | None = None, block_start: int = 0,
+                sampler: PatchSampler | None = None,
+                devices: Sequence[jax.Device] | None = None, dtype: str | None = None
+                ) -> Prediction:
     """Predicts normals at `query_indices` of a cloud (all points when None).
 
     The one network loop of the package: patches are cut block by block (see
@@ -294,7 +294,3 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
     return pred.replace(normals=pred.normals.astype(np.float32),
                         scale_weights=pred.scale_weights.astype(np.float32),
                         selected_scale=pred.selected_scale.astype(np.int32))
-
-
-# The older name of `run_network` (evaluation, training's validation and users call it).
-predict = run_network

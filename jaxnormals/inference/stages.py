@@ -43,7 +43,7 @@ from jaxnormals.sampling import PatchSampler, leaf_rank
 
 __all__ = ["CLASSICAL", "FLAT_PCA", "MIN_PATCH_POINTS", "NETWORK", "SHARED", "SOURCE_NAMES",
            "WIDE_PCA", "CloudNormals", "StageResult", "cloud_normals", "neighbourhood_summary",
-           "source_shares"]
+           "run_tiers", "source_shares"]
 
 # Where a normal came from: the codes of `CloudNormals.sources`, indices into SOURCE_NAMES.
 SOURCE_NAMES = ("network", "shared", "flat PCA", "wide PCA", "classical")
@@ -367,7 +367,8 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
     if counts is not None and max(counts) > n:
         warnings.append(f"the patches of {' and '.join(map(str, counts))} nearest points are "
                         f"clamped to the cloud's {n} points")
-    sampler = model.sampler(points, radius=hood.radius, neighbours=hood.neighbours, name=name)
+    sampler = model.sampler(points, radius=hood.radius, neighbours=hood.neighbours, name=name,
+                            checked=True)
     summary = neighbourhood_summary(sampler, hood)
     summary["warnings"] = warnings + summary["warnings"]
     split = across_processes and jax.process_count() > 1

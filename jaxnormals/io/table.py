@@ -63,12 +63,18 @@ def tokenise(data: bytes) -> tuple[bytes, np.ndarray]:
 def _locate_bad_token(data: bytes, dtype: type) -> tuple[int, str]:
     """Slow path, errors only: finds the first line (1-based) with a token that is not a number."""
     convert = int if dtype is np.int64 else float
-    for number, line in enumerate(data.decode("utf-8", errors="replace").split("\n"), start=1):
+    # Tokens as the fast parser cuts them: bytes.split() splits on _WS_TABLE's ASCII
+    # whitespace alone (str.split() also splits on \x1c-\x1f), and a number is ASCII
+    # (float() would strip a token's Unicode spaces, such as U+0085, and accept it).
+    for number, line in enumerate(data.split(b"\n"), start=1):
         for token in line.split():
+            text = token.decode("utf-8", errors="replace")
             try:
-                convert(token)
+                if not token.isascii():
+                    raise ValueError(text)
+                convert(text)
             except ValueError:
-                return number, token
+                return number, text
     return 0, ""  # unreachable when the fast parser failed
 
 

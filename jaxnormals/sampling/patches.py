@@ -127,6 +127,8 @@ class PatchSampler:
       neighbours: S neighbour counts K_s (>= 1) for ``neighbourhood="knn"``.
       radii: S absolute ball radii (> 0, the cloud's units) instead of the bbox rule.
       name: the cloud's name or path, used in error messages.
+      checked: `points` and `normals` are already those returned by `checks.check_cloud`
+        (with ``extent=True`` or ``plane=True``), so the sampler does not check them again.
     Raises:
       InputError: empty cloud, NaN points, wrong shapes, mismatched normal count,
         zero extent, scales <= 0, bad num_points or thetas.
@@ -137,9 +139,10 @@ class PatchSampler:
                  thetas: Sequence[float] | None = None, workers: int = 1,
                  neighbourhood: str = "bbox", neighbours: Sequence[int] | None = None,
                  radii: Sequence[float] | None = None,
-                 name: str | os.PathLike | None = None):
+                 name: str | os.PathLike | None = None, checked: bool = False):
         self.name = None if name is None else os.fspath(name)
-        self._points, self._normals = check_cloud(points, normals, name=self.name)
+        self._points, self._normals = (points, normals) if checked else check_cloud(
+            points, normals, name=self.name)
         scales_arr = np.asarray(scales, dtype=np.float64).reshape(-1)
         if scales_arr.size == 0:
             raise InputError("scales must hold at least one scale", path=self.name)
@@ -211,7 +214,7 @@ class PatchSampler:
             model's rule; the others keep their ratio to it (``scales[s] / scales[0]``).
           neighbours: a neighbour count for the first scale instead of the model's (the knn
             rule then, whatever the model's); the others keep their ratio to it.
-          **kwargs: ``workers``, ``name``.
+          **kwargs: ``workers``, ``name``, ``checked``.
         """
         from jaxnormals.config import knn_neighbour_counts, thetas_of
 

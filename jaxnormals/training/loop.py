@@ -33,7 +33,7 @@ from jaxnormals.checkpoints import RunPaths
 from jaxnormals.config import HEAD_FIELDS, Config, same_network, same_parameters, validate
 from jaxnormals.datasets import pcpnet
 from jaxnormals.errors import CheckpointError, ConfigError, JaxNormalsError
-from jaxnormals.inference import Model, predict
+from jaxnormals.inference import Model, run_network
 from jaxnormals.metrics import rmse_deg
 from jaxnormals.sampling import PatchBatch, PatchSampler, TrainBatches, prefetch
 from jaxnormals.training.progress import LoopState, Schedule
@@ -80,7 +80,7 @@ def validation_rmse(model: Model, clouds, *, points_per_cloud: int, seed: int = 
         query = cloud.pidx if cloud.pidx is not None else np.arange(len(cloud.points))
         if points_per_cloud > 0:
             query = query[:points_per_cloud]
-        pred = predict(model, cloud.points, query, seed=seed, name=cloud.name)
+        pred = run_network(model, cloud.points, query, seed=seed, name=cloud.name)
         values.append(rmse_deg(pred.normals, cloud.normals[query]))
     return float(np.mean(values))
 

@@ -1,4 +1,4 @@
-"""Reliability of the readers against hostile files (property-based, with hypothesis).
+"""The io layer's readers against hostile files (property-based, with hypothesis).
 
 Every reader (``io.read_pcpnet_cloud``, ``io.read_cloud`` for PLY, XYZ/PTS/TXT and NPY)
 is fed generated files -- well-formed ones with random layouts (tabs, Windows line
@@ -359,6 +359,19 @@ def test_random_bytes_never_escape_as_other_errors(tally, raw):
         path.write_bytes(raw)
         result = attempt(io.read_cloud, path, tally, "text-bytes")
     check_against(result, oracle_text_cloud(raw))
+
+
+@pytest.mark.parametrize("char", ["\x1c", "\x1f", "\x85", "\u2028", "\u00a0"])
+def test_a_unicode_separator_inside_a_token_names_its_line(tmp_path, char):
+    """Python's str.split() splits on these (and float() strips some of them); the reader's
+    tokens are split on ASCII whitespace alone, so the error names the line holding one
+    (it named line 0 and an empty token: found by the mutated-file test above)."""
+    path = tmp_path / "cloud.pts"
+    path.write_bytes(("0 0 0\n1 1 1\n" + char + "2 2 2\n3 3 4\n").encode())
+    with pytest.raises(InputError) as info:
+        io.read_cloud(path)
+    assert info.value.line == 3 and str(path) in str(info.value)
+    assert repr(char + "2") in str(info.value)
 
 
 @pytest.mark.parametrize("ext", [".xyz", ".npy"])
