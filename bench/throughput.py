@@ -25,10 +25,10 @@ Configs: ``paper-single`` (paper widths, 1 scale, batch 64), ``paper-multi`` (3 
 batch 16), ``pcpnet-equivalent`` (PCPNet's single-scale net: point + feature transformer,
 max pooling, no classifier, normal loss only), ``cpu`` (configs/cpu.py, the shipped model).
 
-PCPNet's PyTorch original on the reference 2-core machine: inference 94 patches/s and
-training 32.5 patches/s at batch 64 (single scale), 6.8 patches/s 3-scale inference,
-loader 7,700 / 3,100 patches/s (1 / 3 radii). ``--pcpnet FILE`` takes the single-scale
-figures from `bench/pcpnet_reference.py`'s output instead, measured on the same machine.
+The ``x_pcpnet`` ratios divide by `PCPNET`, PCPNet's PyTorch original as measured once on
+an earlier 2-core machine; ``--pcpnet FILE`` takes the single-scale figures from
+`bench/pcpnet_reference.py`'s output instead, measured on the same machine (bench/README.md,
+"Against PCPNet's own code").
 
 Usage: ``python bench/throughput.py [--quick] [--configs cpu,paper-single] [--dtype bfloat16]
 [--repeats 3] [--infer-batches 32,64,128] [--predict-points 100000] [--pcpnet FILE]``.
@@ -66,6 +66,7 @@ from jaxnormals.training import create_train_state, device_batch, make_train_ste
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ("paper-single", "paper-multi", "pcpnet-equivalent", "cpu")
+# PCPNet's patches/s on an earlier 2-core machine (batch 64; 3-scale inference for multi).
 PCPNET = {"infer_single": 94.0, "train_single": 32.5, "infer_multi": 6.8}
 
 
