@@ -7,14 +7,15 @@ from matplotlib import image as mpimg
 from jaxnormals import plots
 from jaxnormals.errors import InputError
 
+from .conftest import unit_sphere
+
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 NAMES = ("network", "shared", "flat PCA")
 
 
 def _sphere(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(n, 3) points on a sphere of radius 2 around (5, -3, 1e5), and their unit normals."""
-    v = np.random.default_rng(seed).normal(size=(n, 3))
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    v = unit_sphere(n, seed, dtype=np.float64)
     return 2.0 * v + [5.0, -3.0, 1e5], v
 
 
