@@ -133,6 +133,23 @@ def exported(tiny, tmp_path_factory):
     return export_model(tiny, tmp_path_factory.mktemp("model") / "tiny")
 
 
+# Both flat-PCA tiers off (with the shared tier off too, as on tiny models: the network at
+# every point), as ``inference.FIELD=VALUE`` settings.
+NO_TIERS = ("inference.fast_variation=0.0", "inference.wide_variation=0.0")
+
+
+def predict_with(model, points, query=None, *settings: str, progress: bool = False,
+                 **options):
+    """`inference.cloud_normals` at `query` (None: every point) with
+    ``PredictOptions(settings=settings, **options)`` (settings: ``inference.FIELD=VALUE``);
+    returns its `CloudNormals` (.normals, .sources, .summary)."""
+    from jaxnormals.inference import cloud_normals
+    from jaxnormals.options import PredictOptions
+
+    return cloud_normals(model, points, PredictOptions(settings=settings, **options),
+                         query_indices=query, progress=progress)
+
+
 # --- data: the built-in benchmark, small -----------------------------------------------------
 
 

@@ -6,21 +6,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxnormals import baselines, inference, predict
+from jaxnormals import baselines, predict
 from jaxnormals.errors import InputError
 from jaxnormals.inference import stages
-from jaxnormals.options import PredictOptions
+
+from .conftest import NO_TIERS, predict_with
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-# Both flat-PCA tiers off: the network at every point (tiny_knn's shared tier is off).
-NO_TIERS = ("inference.fast_variation=0.0", "inference.wide_variation=0.0")
-
-
-def _predict(model, points, query=None, *settings: str) -> inference.CloudNormals:
-    """`inference.cloud_normals` at `query` (None: every point) with these
-    ``inference.FIELD=VALUE`` settings."""
-    return inference.cloud_normals(model, points, PredictOptions(settings=settings),
-                                   query_indices=query)
 
 
 def _plane_with_a_bump(n=6000, seed=0):
@@ -34,8 +26,8 @@ def _plane_with_a_bump(n=6000, seed=0):
 def test_the_fast_path_is_the_network_where_it_runs_and_pca_where_flat(tiny_knn):
     pts = _plane_with_a_bump()
     query = np.arange(0, len(pts), 3)
-    full = _predict(tiny_knn, pts, query, *NO_TIERS).normals
-    result = _predict(tiny_knn, pts, query, "inference.fast_variation=0.01")
+    full = predict_with(tiny_knn, pts, query, *NO_TIERS).normals
+    result = predict_with(tiny_knn, pts, query, "inference.fast_variation=0.01")
     fast, summary = result.normals, result.summary
     pca, variation = baselines.pca_with_variation(pts, query, k=16)
     flat = variation < 0.01
@@ -54,7 +46,7 @@ def test_the_fast_path_is_the_network_where_it_runs_and_pca_where_flat(tiny_knn)
 
 def test_the_fast_path_threshold_is_checked(tiny_knn):
     with pytest.raises(InputError, match=r"fast_variation must be in \[0, 1/3\]"):
-        _predict(tiny_knn, _plane_with_a_bump(500), None, "inference.fast_variation=0.5")
+        predict_with(tiny_knn, _plane_with_a_bump(500), None, "inference.fast_variation=0.5")
 
 
 def test_surface_variation_is_zero_on_a_plane_and_one_third_for_isotropic_noise():
@@ -94,8 +86,8 @@ def _noisy_plane_with_a_ridge(n=8000, seed=0):
 def test_the_wide_tier_takes_noisy_flat_points_with_their_wide_pca_normal(tiny_knn):
     pts = _noisy_plane_with_a_ridge()
     query = np.arange(0, len(pts), 4)
-    full = _predict(tiny_knn, pts, query, *NO_TIERS).normals
-    result = _predict(tiny_knn, pts, query, "inference.fast_variation=0.01",
+    full = predict_with(tiny_knn, pts, query, *NO_TIERS).normals
+    result = predict_with(tiny_knn, pts, query, "inference.fast_variation=0.01",
                       "inference.wide_variation=0.01")
     fast, summary = result.normals, result.summary
     small_pca, small = baselines.pca_with_variation(pts, query, k=16)
@@ -122,20 +114,20 @@ def test_the_wide_tier_takes_noisy_flat_points_with_their_wide_pca_normal(tiny_k
     assert rest[crease].mean() > 0.9
     # the stages are independent: a fast_variation of 0 leaves the wide one on its own, a
     # wide_variation of 0 the small one
-    result = _predict(tiny_knn, pts, query, "inference.fast_variation=0.0",
+    result = predict_with(tiny_knn, pts, query, "inference.fast_variation=0.0",
                       "inference.wide_variation=0.01")
     alone, summary = result.normals, result.summary
     assert summary["fast_tiers"] == [[512, 0.01]]
     assert summary["fast_shares"] == pytest.approx([(wide < 0.01).mean()])
     np.testing.assert_array_equal(alone[wide < 0.01], wide_pca[wide < 0.01])
-    summary = _predict(tiny_knn, pts, query, "inference.fast_variation=0.01",
+    summary = predict_with(tiny_knn, pts, query, "inference.fast_variation=0.01",
                        "inference.wide_variation=0.0").summary
     assert summary["fast_shares"] == pytest.approx([first.mean()])
 
 
 def test_the_wide_tier_is_dropped_on_clouds_smaller_than_its_neighbourhood(tiny_knn):
     pts = _noisy_plane_with_a_ridge(200)
-    result = _predict(tiny_knn, pts, None, "inference.fast_variation=0.01",
+    result = predict_with(tiny_knn, pts, None, "inference.fast_variation=0.01",
                       "inference.wide_variation=0.3")
     out, summary = result.normals, result.summary
     assert len(summary["fast_shares"]) == 1 and np.isfinite(out).all()
@@ -143,7 +135,7 @@ def test_the_wide_tier_is_dropped_on_clouds_smaller_than_its_neighbourhood(tiny_
 
 def test_the_wide_threshold_is_checked(tiny_knn):
     with pytest.raises(InputError, match=r"wide_variation must be in \[0, 1/3\]"):
-        _predict(tiny_knn, _plane_with_a_bump(500), None, "inference.wide_variation=-0.1")
+        predict_with(tiny_knn, _plane_with_a_bump(500), None, "inference.wide_variation=-0.1")
     with pytest.raises(Exception, match=r"inference.wide_variation must be in \[0, 1/3\]"):
         from jaxnormals import config
         config.validate(dataclasses.replace(tiny_knn.config, inference=dataclasses.replace(

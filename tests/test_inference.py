@@ -12,15 +12,13 @@ from jaxnormals.errors import CheckpointError, InputError
 from jaxnormals.inference import average_models, load_model, random_model
 from jaxnormals.options import PredictOptions
 from jaxnormals.predict import estimate_normals
+from tests.conftest import predict_with
 from tests.conftest import unit_sphere as _sphere
 
 
-def _normals(model, points, query=None, *settings: str, **options) -> np.ndarray:
-    """`inference.cloud_normals`'s normals at `query` (None: every point), with
-    ``PredictOptions(settings=settings, **options)`` (settings: ``inference.FIELD=VALUE``)."""
-    return inference.cloud_normals(model, points,
-                                   PredictOptions(settings=settings, **options),
-                                   query_indices=query).normals
+def _normals(*args, **kwargs) -> np.ndarray:
+    """The normals of `conftest.predict_with` (same arguments)."""
+    return predict_with(*args, **kwargs).normals
 
 
 def test_export_then_load_model_restores_the_variables(tiny, exported):

@@ -10,17 +10,12 @@ from scipy.spatial import cKDTree
 from jaxnormals import predict
 from jaxnormals.config import ConfigError, InferenceConfig, load_preset, validate
 from jaxnormals.errors import InputError
-from jaxnormals.inference import CloudNormals, cloud_normals, random_model, sharing
-from jaxnormals.options import PredictOptions
+from jaxnormals.inference import random_model, sharing
+
+from .conftest import NO_TIERS, predict_with
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 # Both flat-PCA tiers off.
-NO_TIERS = ("inference.fast_variation=0.0", "inference.wide_variation=0.0")
-
-
-def _predict(model, points, *settings: str, progress: bool = False) -> CloudNormals:
-    """`cloud_normals` of every point with these ``inference.FIELD=VALUE`` settings."""
-    return cloud_normals(model, points, PredictOptions(settings=settings), progress=progress)
 
 
 def _roof(n_side=60, seed=0):
@@ -101,8 +96,8 @@ def _smooth_sheet(n=4000, seed=0):
 
 def test_the_shared_tier_runs_the_network_at_anchors_and_unshared_points(tiny_knn):
     pts = _smooth_sheet()
-    full = _predict(tiny_knn, pts, *NO_TIERS, "inference.share_angle=0.0").normals
-    result = _predict(tiny_knn, pts, *NO_TIERS, "inference.share_angle=10.0")
+    full = predict_with(tiny_knn, pts, None, *NO_TIERS, "inference.share_angle=0.0").normals
+    result = predict_with(tiny_knn, pts, None, *NO_TIERS, "inference.share_angle=10.0")
     out, summary = result.normals, result.summary
     # what the tier must give, from the full network's normals alone
     tree, query = cKDTree(pts), np.arange(len(pts))
@@ -125,15 +120,15 @@ def test_the_shared_tier_runs_the_network_at_anchors_and_unshared_points(tiny_kn
 def test_the_shared_tier_leaves_bbox_models_alone():
     m = random_model(load_preset(CONFIGS / "tiny.py"), seed=0)
     pts = _smooth_sheet(1500)
-    result = _predict(m, pts, *NO_TIERS, "inference.share_angle=10.0")
+    result = predict_with(m, pts, None, *NO_TIERS, "inference.share_angle=10.0")
     out, summary = result.normals, result.summary
-    np.testing.assert_array_equal(out, _predict(m, pts, *NO_TIERS).normals)
+    np.testing.assert_array_equal(out, predict_with(m, pts, None, *NO_TIERS).normals)
     assert summary["shared_share"] == 0.0
 
 
 def test_the_share_angle_is_checked(tiny_knn):
     with pytest.raises(InputError, match=r"share_angle must be in \[0, 90\) degrees"):
-        _predict(tiny_knn, _smooth_sheet(200), "inference.share_angle=90.0")
+        predict_with(tiny_knn, _smooth_sheet(200), None, "inference.share_angle=90.0")
     config = load_preset(CONFIGS / "tiny.py")
     for bad in ({"share_angle": -1.0}, {"share_stride": 1}, {"share_min_anchors": 0},
                 {"share_min_anchors": 49}):
@@ -169,7 +164,7 @@ def test_one_progress_bar_counts_every_point_once(tiny_knn, monkeypatch):
     pts = _smooth_sheet(3000)
     rough = pts[:, 0] > 0  # noisy there: the fast path takes the other half
     pts[rough, 2] += 0.02 * np.random.default_rng(3).standard_normal(rough.sum())
-    summary = _predict(tiny_knn, pts, "inference.fast_variation=0.002",
+    summary = predict_with(tiny_knn, pts, None, "inference.fast_variation=0.002",
                        "inference.share_angle=10.0", progress=True).summary
     assert 0 < summary["fast_share"] < 1 and summary["shared_share"] > 0  # all three count
     assert closed[0] == (len(pts), len(pts))  # (tqdm may close again when collected)

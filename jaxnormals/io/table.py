@@ -69,9 +69,9 @@ def _locate_bad_token(data: bytes, dtype: type) -> tuple[int, str]:
     for number, line in enumerate(data.split(b"\n"), start=1):
         for token in line.split():
             text = token.decode("utf-8", errors="replace")
+            if not token.isascii():
+                return number, text
             try:
-                if not token.isascii():
-                    raise ValueError(text)
                 convert(text)
             except ValueError:
                 return number, text
