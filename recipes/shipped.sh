@@ -8,7 +8,7 @@
 # run continues with --resume. Stage 9 starts from the stage-8 weights of the bbox lineage
 # (BBOX, default the committed jaxnormals/weights/bbox-v1) and fine-tunes them with knn
 # patches on clouds at many densities and scene scale; stage 10 fine-tunes stage 9 at
-# 64 + 256 neighbours. The whole lineage from scratch:
+# 64 + 256 neighbours, and stage 11 trains stage 10 for 5 more epochs. The whole lineage from scratch:
 #
 #     FROM_SCRATCH=1 bash recipes/shipped.sh   # recipes/bbox-v1.sh first, stage 9 from its export
 #
@@ -72,7 +72,15 @@ train knn2 --init-from $RUNS/knn1 --set model.neighbourhood=knn --set model.neig
     --set model.num_points=256 --set train.normal_loss=squared --set train.learning_rate=2e-4 \
     --set train.epochs=5 --set data.patches_per_shape=100
 
-# 4. The inference settings written with the weights. The fast path's threshold (0.004) and
+# 4. Stage 11: stage 10 fine-tuned 5 more epochs with the same settings (a new cosine cycle
+#    from 2e-4). Chosen on validation against a weighted-fit head fine-tuned the same way
+#    (model.normal_head=weighted_fit, model.fit_residual=true, train.plane_loss_weight=0:
+#    15.85 against 15.81 degrees on the training loop's validation; MODEL_CARD.md).
+train knn3 --init-from $RUNS/knn2 --set model.neighbourhood=knn --set model.neighbours=64,256 \
+    --set model.num_points=256 --set train.normal_loss=squared --set train.learning_rate=2e-4 \
+    --set train.epochs=5 --set data.patches_per_shape=100
+
+# 5. The inference settings written with the weights. The fast path's threshold (0.004) and
 #    the shared tier's angle (16 degrees, with the config's stride 4, 48 neighbours, 6
 #    anchors) were chosen together on validation by `bench/tune_shared_tier.py
 #    --fast-variations ...` (whole-cloud predictions of every validation point: about 40
@@ -85,6 +93,6 @@ train knn2 --init-from $RUNS/knn1 --set model.neighbourhood=knn --set model.neig
 #    (at 0.016) for noisy dense scans. Prediction computes in bfloat16 where the hardware's
 #    bf16 matmuls are fast (inference.dtype auto: a GPU, a CPU with AMX or AVX512-BF16),
 #    float32 elsewhere.
-jaxnormals export $RUNS/knn2 -o "$SHIPPED" --set inference.fast_variation=0.004 \
+jaxnormals export $RUNS/knn3 -o "$SHIPPED" --set inference.fast_variation=0.004 \
     --set inference.dtype=auto --set inference.share_angle=16
 echo "shipped: $SHIPPED"

@@ -3,8 +3,10 @@ document, every name it gives a module exists there, and every repository file o
 document cites exists."""
 
 import ast
+import functools
 import importlib.util
 import re
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -112,13 +114,24 @@ def test_every_name_the_architecture_gives_a_module_exists():
     assert not stale, f"docs/ARCHITECTURE.md names what the code does not have: {stale}"
 
 
+@functools.cache
+def _ignored(path: Path) -> bool:
+    """True for what git ignores (a developer's data/, runs/, results/): such a folder is not
+    part of the repository, so a word that starts with its name is not a path it cites."""
+    try:
+        return subprocess.run(["git", "check-ignore", "-q", str(path)], cwd=ROOT,
+                              capture_output=True).returncode == 0
+    except OSError:  # no git: every entry counts
+        return False
+
+
 def _cited_paths(text: str, folder: Path = ROOT) -> set[str]:
     """Repository paths a document in `folder` cites: link targets, and words in backticks
     or prose whose first part is a top-level entry of the repository (``bench/README.md``,
     ``jaxnormals/weights/default``, ``docs/``) or of `folder` (``results/X.jsonl`` in
     bench/README.md), or that name a markdown document."""
     top = {p.name for base in {ROOT, folder} for p in base.iterdir()
-           if not p.name.startswith(".")}
+           if not p.name.startswith(".") and not _ignored(p)}
     cited = {t for t in _LINKED.findall(text) if "://" not in t and not t.startswith("#")}
     for word in _PATH_LIKE.findall(re.sub(r"https?://\S+", " ", text)):
         word = word.rstrip(".,:;)")
