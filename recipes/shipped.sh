@@ -8,7 +8,8 @@
 # run continues with --resume. Stage 9 starts from the stage-8 weights of the bbox lineage
 # (BBOX, default the committed jaxnormals/weights/bbox-v1) and fine-tunes them with knn
 # patches on clouds at many densities and scene scale; stage 10 fine-tunes stage 9 at
-# 64 + 256 neighbours, and stage 11 trains stage 10 for 5 more epochs. The whole lineage from scratch:
+# 64 + 256 neighbours, and stage 11 trains stage 10 for 5 more epochs. The whole lineage
+# from scratch:
 #
 #     FROM_SCRATCH=1 bash recipes/shipped.sh   # recipes/bbox-v1.sh first, stage 9 from its export
 #
@@ -68,17 +69,16 @@ train knn1 --init-from "$BBOX" --set model.neighbourhood=knn \
 # 3. Stage 10: a small and a large neighbourhood for the gate to choose between (64 and 256
 #    neighbours; the 64-point scale is its 64 points tiled 4 times, which inference runs at a
 #    quarter of the work), fine-tuned from stage 9 on the same clouds.
-train knn2 --init-from $RUNS/knn1 --set model.neighbourhood=knn --set model.neighbours=64,256 \
-    --set model.num_points=256 --set train.normal_loss=squared --set train.learning_rate=2e-4 \
-    --set train.epochs=5 --set data.patches_per_shape=100
+KNN_64_256=(--set model.neighbourhood=knn --set model.neighbours=64,256
+            --set model.num_points=256 --set train.normal_loss=squared
+            --set train.learning_rate=2e-4 --set train.epochs=5 --set data.patches_per_shape=100)
+train knn2 --init-from $RUNS/knn1 "${KNN_64_256[@]}"
 
 # 4. Stage 11: stage 10 fine-tuned 5 more epochs with the same settings (a new cosine cycle
 #    from 2e-4). Chosen on validation against a weighted-fit head fine-tuned the same way
 #    (model.normal_head=weighted_fit, model.fit_residual=true, train.plane_loss_weight=0:
 #    15.85 against 15.81 degrees on the training loop's validation; MODEL_CARD.md).
-train knn3 --init-from $RUNS/knn2 --set model.neighbourhood=knn --set model.neighbours=64,256 \
-    --set model.num_points=256 --set train.normal_loss=squared --set train.learning_rate=2e-4 \
-    --set train.epochs=5 --set data.patches_per_shape=100
+train knn3 --init-from $RUNS/knn2 "${KNN_64_256[@]}"
 
 # 5. The inference settings written with the weights. The fast path's threshold (0.004) and
 #    the shared tier's angle (16 degrees, with the config's stride 4, 48 neighbours, 6

@@ -88,7 +88,7 @@ def test_the_wide_tier_takes_noisy_flat_points_with_their_wide_pca_normal(tiny_k
     query = np.arange(0, len(pts), 4)
     full = predict_with(tiny_knn, pts, query, *NO_TIERS).normals
     result = predict_with(tiny_knn, pts, query, "inference.fast_variation=0.01",
-                      "inference.wide_variation=0.01")
+                          "inference.wide_variation=0.01")
     fast, summary = result.normals, result.summary
     small_pca, small = baselines.pca_with_variation(pts, query, k=16)
     wide_pca, wide = baselines.pca_with_variation(
@@ -115,20 +115,20 @@ def test_the_wide_tier_takes_noisy_flat_points_with_their_wide_pca_normal(tiny_k
     # the stages are independent: a fast_variation of 0 leaves the wide one on its own, a
     # wide_variation of 0 the small one
     result = predict_with(tiny_knn, pts, query, "inference.fast_variation=0.0",
-                      "inference.wide_variation=0.01")
+                          "inference.wide_variation=0.01")
     alone, summary = result.normals, result.summary
     assert summary["fast_tiers"] == [[512, 0.01]]
     assert summary["fast_shares"] == pytest.approx([(wide < 0.01).mean()])
     np.testing.assert_array_equal(alone[wide < 0.01], wide_pca[wide < 0.01])
     summary = predict_with(tiny_knn, pts, query, "inference.fast_variation=0.01",
-                       "inference.wide_variation=0.0").summary
+                           "inference.wide_variation=0.0").summary
     assert summary["fast_shares"] == pytest.approx([first.mean()])
 
 
 def test_the_wide_tier_is_dropped_on_clouds_smaller_than_its_neighbourhood(tiny_knn):
     pts = _noisy_plane_with_a_ridge(200)
     result = predict_with(tiny_knn, pts, None, "inference.fast_variation=0.01",
-                      "inference.wide_variation=0.3")
+                          "inference.wide_variation=0.3")
     out, summary = result.normals, result.summary
     assert len(summary["fast_shares"]) == 1 and np.isfinite(out).all()
 

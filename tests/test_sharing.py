@@ -15,7 +15,6 @@ from jaxnormals.inference import random_model, sharing
 from .conftest import NO_TIERS, predict_with
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-# Both flat-PCA tiers off.
 
 
 def _roof(n_side=60, seed=0):
@@ -165,6 +164,6 @@ def test_one_progress_bar_counts_every_point_once(tiny_knn, monkeypatch):
     rough = pts[:, 0] > 0  # noisy there: the fast path takes the other half
     pts[rough, 2] += 0.02 * np.random.default_rng(3).standard_normal(rough.sum())
     summary = predict_with(tiny_knn, pts, None, "inference.fast_variation=0.002",
-                       "inference.share_angle=10.0", progress=True).summary
+                           "inference.share_angle=10.0", progress=True).summary
     assert 0 < summary["fast_share"] < 1 and summary["shared_share"] > 0  # all three count
     assert closed[0] == (len(pts), len(pts))  # (tqdm may close again when collected)
