@@ -11,7 +11,9 @@ Variants (every normal sign-aligned before a mean):
 - ``filter kK aA``: the mean of the network's normals at a point and its K nearest cloud
   points, counting only those within A degrees of the point's own (an angle-thresholded
   neighbour filter of the normal field); ``gated`` also blends it with the point's own normal
-  by the gate's weight of the large scale (``p * filtered + (1 - p) * own``).
+  by the gate's weight of the large scale (``p * filtered + (1 - p) * own``): both
+  `inference.filtering.filter_normals`, the rule of the pipeline's filter stage (the gated
+  form; weight 1 for the plain one).
 
 The filter needs the network at every point's neighbours too (so ``--points`` centres cost
 ``--points * (1 + K)`` patches). Prints one table: the mean of per-cloud RMSE (degrees) over
@@ -38,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from sampler import machine  # noqa: E402  (bench/sampler.py)
 
 from jaxnormals import metrics  # noqa: E402
-from jaxnormals.inference import resolve_model, run_network  # noqa: E402
+from jaxnormals.inference import filtering, resolve_model, run_network  # noqa: E402
 from jaxnormals.io import read_pcpnet_cloud, read_shape_list  # noqa: E402
 
 NOISE_TAGS = {"1.00e-02": "low", "5.00e-02": "med", "1.00e-01": "high"}
@@ -51,15 +53,6 @@ def aligned(reference: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """`normals` (..., 3) with each sign flipped to face its `reference` (..., 3) row."""
     dot = np.sum(reference * normals, axis=-1, keepdims=True)
     return np.where(dot < 0, -normals, normals)
-
-
-def neighbour_filter(own: np.ndarray, around: np.ndarray, max_angle: float) -> np.ndarray:
-    """(Q, 3) own normals and (Q, K, 3) the neighbours' -> (Q, 3) the unit mean of own and the
-    neighbours within `max_angle` degrees of own (sign-aligned)."""
-    around = aligned(own[:, None], around)
-    keep = np.sum(around * own[:, None], axis=-1) > np.cos(np.radians(max_angle))
-    mean = own + np.sum(around * keep[..., None], axis=1)
-    return mean / np.linalg.norm(mean, axis=1, keepdims=True)
 
 
 def groups_of(name: str) -> tuple[str, str]:
@@ -102,12 +95,14 @@ def cloud_variants(model, others, cloud, args) -> dict[str, np.ndarray]:
             sampler = model.sampler(cloud.points, neighbours=k)
             total += aligned(own, run_network(model, cloud.points, query, sampler=sampler).normals)
         out["tta"] = total
-    large = pred.scale_weights[inverse[:, 0], -1][:, None]
+    large = pred.scale_weights[inverse[:, 0], -1]
     for k in args.filter_neighbours:
         for angle in args.filter_angles:
-            filtered = neighbour_filter(own, field[:, 1:k + 1], angle)
-            out[f"filter k{k} a{angle:g}"] = filtered
-            out[f"filter k{k} a{angle:g} gated"] = large * filtered + (1 - large) * own
+            around = field[:, 1:k + 1]
+            out[f"filter k{k} a{angle:g}"] = filtering.filter_normals(
+                own, around, np.ones(len(own)), angle)
+            out[f"filter k{k} a{angle:g} gated"] = filtering.filter_normals(
+                own, around, large, angle)
     return out
 
 

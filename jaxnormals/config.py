@@ -219,6 +219,14 @@ class InferenceConfig:
     share_stride: int = 4
     share_neighbours: int = 48
     share_min_anchors: int = 6
+    # The neighbour filter (inference.filtering), after every other stage: a point's normal
+    # moves towards the sign-aligned mean of its own and those of its filter_neighbours
+    # nearest points that lie within filter_angle degrees of it, by the gate's weight of the
+    # model's largest scale at that point (the network's points only). A sparse query is
+    # widened by its points' neighbours (up to 1 + filter_neighbours times the patches).
+    # 0 = off.
+    filter_neighbours: int = 0
+    filter_angle: float = 25.0
     # The network's compute dtype in prediction: "model" (model.dtype), "float32",
     # "bfloat16", or "auto": bfloat16 where the hardware has fast bf16 matmuls (a GPU or TPU,
     # a CPU with AMX or AVX512-BF16), else float32 (inference.prediction.compute_dtype).
@@ -334,6 +342,12 @@ def validate_inference(i: InferenceConfig) -> InferenceConfig:
         raise ConfigError(f"inference.share_stride must be >= 2, share_neighbours >= 1 and "
                           f"share_min_anchors in [1, share_neighbours], got {i.share_stride}, "
                           f"{i.share_neighbours}, {i.share_min_anchors}")
+    if i.filter_neighbours < 0:
+        raise ConfigError(f"inference.filter_neighbours must be >= 0 (0 = off), got "
+                          f"{i.filter_neighbours}")
+    if not 0 < i.filter_angle < 90:
+        raise ConfigError(f"inference.filter_angle must be in (0, 90) degrees, got "
+                          f"{i.filter_angle}")
     if i.chunk_size < 1:
         raise ConfigError(f"inference.chunk_size must be >= 1, got {i.chunk_size}")
     if i.orient_neighbours < 1:

@@ -196,8 +196,10 @@ def printed(proc: subprocess.CompletedProcess) -> list[str]:
 @pytest.mark.parametrize("extra", [
     ["--set", "inference.fast_variation=0.01", "--set", "inference.wide_variation=0.05"],
     ["--neighbourhood", "knn:40", "--set", "inference.share_angle=20"],
+    ["--neighbourhood", "knn:40", "--set", "inference.share_angle=20",
+     "--set", "inference.filter_neighbours=8"],
     ["--neighbourhood", "knn:40"]],
-    ids=["bbox-fast", "knn-shared", "knn"])
+    ids=["bbox-fast", "knn-shared", "knn-shared-filter", "knn"])
 def test_two_processes_predict_one_cloud_as_one_process(exported, tmp_path, extra, capsys):
     cloud = tmp_path / "cloud.xyz"
     np.savetxt(cloud, flat_and_curved(1331), fmt="%.6f")  # uneven shares, several blocks

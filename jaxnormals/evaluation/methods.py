@@ -271,8 +271,11 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
                  batch_size: int = 64, seed: int = 0) -> Method:
     """A trained (or random) :class:`jaxnormals.inference.Model` as a method.
 
-    Predictions come from ``jaxnormals.inference.run_network``; the cloud's ground-truth
-    normals are passed along (when it has them and M <= ``MAX_PLANE_POINTS``) so that the
+    Predictions come from ``jaxnormals.inference.run_network`` (the network at every
+    evaluated point); a model whose ``inference.filter_neighbours`` is on gets its normals
+    from ``inference.cloud_normals`` with the exact preset (the network everywhere, then
+    the neighbour filter, `inference.filtering`). The cloud's ground-truth normals are passed
+    along (when it has them and M <= ``MAX_PLANE_POINTS``) so that the
     LPFC labels and point logits come back for the plane-classification accuracy.
 
     Args:
@@ -287,9 +290,12 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
     """
     from jaxnormals import inference  # deferred: importing JAX is not needed for baselines
     from jaxnormals.config import thetas_of
+    from jaxnormals.options import PredictOptions
 
-    mc = model.config.model
+    mc, settings = model.config.model, model.config.inference
     name = name or str(model.name or "model")
+    filtered = settings.filter_neighbours > 0
+    exact = PredictOptions(preset="exact", batch_size=batch_size, seed=seed)
 
     def predict(ec: EvalCloud) -> MethodOutput:
         gt = ec.cloud.normals
@@ -297,7 +303,12 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
             gt = None
         pred = inference.run_network(model, ec.cloud.points, ec.query_indices, normals=gt,
                                      batch_size=batch_size, seed=seed, name=ec.cloud.name)
-        return MethodOutput(normals=pred.normals, selected_scale=pred.selected_scale,
+        normals = pred.normals
+        if filtered:  # the network everywhere, then the model's neighbour filter
+            normals = inference.cloud_normals(
+                model, ec.cloud.points, exact, query_indices=ec.query_indices,
+                name=ec.cloud.name).normals
+        return MethodOutput(normals=normals, selected_scale=pred.selected_scale,
                             point_logits=pred.point_logits, plane_labels=pred.plane_labels)
 
     def plane_patches(ec: EvalCloud, count: int, pseed: int):
@@ -314,6 +325,8 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
           "variables_sha1": _digest(model.variables),
           "scales": list(mc.scales), "num_points": int(mc.num_points),
           "batch_size": int(batch_size), "seed": int(seed)}
+    if filtered:
+        fp["filter"] = [int(settings.filter_neighbours), float(settings.filter_angle)]
     return Method(name=name, predict=predict, fingerprint=fp,
                   scales=tuple(float(s) for s in mc.scales) if len(mc.scales) > 1 else None,
                   plane_classifier=mc.plane_classifier,

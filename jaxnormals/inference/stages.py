@@ -35,7 +35,7 @@ from jaxnormals import baselines, distributed
 from jaxnormals.checks import check_cloud, check_indices
 from jaxnormals.config import InferenceConfig, knn_neighbour_counts
 from jaxnormals.errors import InputError
-from jaxnormals.inference import sharing
+from jaxnormals.inference import filtering, sharing
 from jaxnormals.inference.models import Model
 from jaxnormals.inference.prediction import BLOCK, FALLBACK_NEIGHBOURS, run_network
 from jaxnormals.options import Neighbourhood, PredictOptions, Rule
@@ -121,6 +121,9 @@ class _Run:
     sampler: PatchSampler | None = None
     settings: InferenceConfig = InferenceConfig()
     options: PredictOptions = PredictOptions()
+    # (query.size,) the gate's weight of the largest scale where the network ran, else 0
+    # (the neighbour filter's blend; `network` fills it).
+    large_weight: np.ndarray | None = None
 
     def network(self, positions: np.ndarray) -> np.ndarray:
         """The network's normals at ``query[positions]``: `chunk_size` positions per
@@ -132,19 +135,23 @@ class _Run:
         first, stop = distributed.process_rows(positions.size, align=BLOCK) if self.split \
             else (0, positions.size)
         mine = np.empty((stop - first, 3), dtype=np.float32)
+        weight = np.empty(stop - first, dtype=np.float32)
         for start in range(first, stop, chunk):
             part = np.arange(start, min(start + chunk, stop))
-            mine[part - first] = run_network(
+            pred = run_network(
                 self.model, self.points, self.query[positions[part]],
                 batch_size=self.options.batch_size, seed=self.options.seed,
                 progress=False if self.split else self.bar, name=label,
                 block_start=start // BLOCK, sampler=self.sampler,
-                dtype=self.settings.dtype).normals
-        if not self.split:
-            return mine
-        every = distributed.gather_rows(mine)
-        self.bar.update(positions.size)
-        return every
+                dtype=self.settings.dtype)
+            mine[part - first] = pred.normals
+            weight[part - first] = pred.scale_weights[:, -1]
+        if self.split:
+            mine, weight = distributed.gather_rows(mine), distributed.gather_rows(weight)
+            self.bar.update(positions.size)
+        if self.large_weight is not None:
+            self.large_weight[positions] = weight
+        return mine
 
 
 def _percent(share: float) -> str:
@@ -371,13 +378,17 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
                             checked=True)
     summary = neighbourhood_summary(sampler, hood)
     summary["warnings"] = warnings + summary["warnings"]
+    widened = _widen_for_filter(sampler, query, settings)
+    if widened is not None:
+        query = widened.query
     split = across_processes and jax.process_count() > 1
     label = None if name is None else os.fspath(name)
     bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=label or "predict",
                smoothing=0.05)
     run = _Run(points=sampler.points, tree=sampler.tree, rank=sampler.leaf_rank, query=query,
                bar=bar, name=name, split=split, overridden=hood.rule is not Rule.MODEL,
-               model=model, sampler=sampler, settings=settings, options=options)
+               model=model, sampler=sampler, settings=settings, options=options,
+               large_weight=None if widened is None else np.zeros(query.size, np.float32))
     stages: list[Callable[[np.ndarray], StageResult]] = [
         lambda left: flat_pca_stage(run, left, k=settings.fast_neighbours,
                                     threshold=settings.fast_variation, source=FLAT_PCA),
@@ -398,7 +409,53 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
     tiers = [(k, t, source) for k, t, source in (
         (settings.fast_neighbours, settings.fast_variation, FLAT_PCA),
         (settings.wide_neighbours, settings.wide_variation, WIDE_PCA)) if t > 0 and n >= k]
-    return _finish(query.size, results, summary, tiers)
+    result = _finish(query.size, results, summary, tiers)
+    return result if widened is None else _filtered(result, widened, run.large_weight, settings)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Widened:
+    """The query the stages run on when the neighbour filter is on: the asked points and
+    their neighbours (`query`, sorted), and where the asked points (`asked`, (M,)) and each
+    one's neighbours (`around`, (M, k)) lie in it."""
+
+    query: np.ndarray
+    asked: np.ndarray
+    around: np.ndarray
+
+
+def _widen_for_filter(sampler: PatchSampler, query: np.ndarray,
+                      settings: InferenceConfig) -> _Widened | None:
+    """The widened query of the neighbour filter, or None where it is off (0 neighbours,
+    ball patches, or a cloud of no more points than the filter's neighbours)."""
+    k = settings.filter_neighbours
+    if k <= 0 or sampler.neighbourhood != "knn" or sampler.num_cloud_points <= k:
+        return None
+    around = filtering.neighbour_rows(sampler.tree, sampler.points, query, k)
+    every, inverse = np.unique(np.concatenate([query, around.ravel()]), return_inverse=True)
+    return _Widened(every, inverse[:query.size], inverse[query.size:].reshape(around.shape))
+
+
+def _filtered(result: CloudNormals, widened: _Widened, large_weight: np.ndarray,
+              settings: InferenceConfig) -> CloudNormals:
+    """`result` (on the widened query) filtered at the asked points, and only those."""
+    asked = widened.asked
+    normals = filtering.filter_normals(result.normals[asked], result.normals[widened.around],
+                                       large_weight[asked], settings.filter_angle)
+    sources = result.sources[asked]
+    moved = float(np.mean(large_weight[asked] > 0))
+    line = (f"filter: {_percent(moved)} (towards the mean of the {settings.filter_neighbours} "
+            f"nearest normals within {settings.filter_angle:g} degrees, by the gate's weight "
+            f"of the large scale; {widened.query.size} points predicted for "
+            f"{asked.size})")
+    shares = source_shares(sources)
+    summary = dict(result.summary, stages=[*result.summary["stages"], line], shares=shares,
+                   sources_text=_sources_text(shares),
+                   shared_share=shares.get("shared", 0.0))
+    ran = (FLAT_PCA, WIDE_PCA)[:len(result.summary["fast_tiers"])]  # in this order only
+    summary["fast_shares"] = [shares.get(SOURCE_NAMES[s], 0.0) for s in ran]
+    summary["fast_share"] = float(sum(summary["fast_shares"]))
+    return CloudNormals(normals, sources, SOURCE_NAMES, summary)
 
 
 def _finish(m: int, results: list[StageResult], summary: dict[str, Any],

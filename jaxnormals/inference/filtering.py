@@ -1,0 +1,69 @@
+"""The neighbour filter: the last stage of a whole-cloud prediction (`stages.cloud_normals`).
+
+Under noise the network's normals at neighbouring points err independently in part, so their
+mean is closer to the surface's; across a crease the neighbours' normals differ by more than
+the threshold and are left out of the mean, so edges keep their sides. At a point p with own
+normal n_p, its `k` nearest cloud points q and the gate's weight w_p of the model's largest
+scale (near 0 on clean surfaces, where the small scale wins; near 1 under noise):
+
+    mean_p = unit(n_p + sum of the n_q, sign-aligned with n_p, within `max_angle` of it)
+    filtered_p = unit(w_p * mean_p + (1 - w_p) * n_p)
+
+Points whose normal did not come from the network (flat PCA, shared) have w = 0 and keep
+theirs. The figures that chose it (MODEL_CARD.md, "After stage 11") are from
+`bench/inference_variants.py`, which computes the same rule.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def neighbour_rows(tree: cKDTree, points: np.ndarray, centres: np.ndarray, k: int
+                   ) -> np.ndarray:
+    """(M, k) int64 indices of the `k` nearest cloud points of each centre, itself excluded
+    (the first of the k + 1 nearest, or the one equal to the centre, is dropped).
+
+    Args:
+      tree: the cloud's cKDTree.
+      points: (N, 3) the cloud, N > k.
+      centres: (M,) int cloud indices.
+      k: >= 1.
+    """
+    _, rows = tree.query(points[centres], k + 1, workers=-1)
+    rows = np.asarray(rows, dtype=np.int64)
+    # A duplicate point may come before the centre itself: drop the centre wherever it is,
+    # else the farthest.
+    own = rows == centres[:, None]
+    drop = np.where(own.any(axis=1), np.argmax(own, axis=1), k)
+    keep = np.ones_like(rows, dtype=bool)
+    keep[np.arange(rows.shape[0]), drop] = False
+    return rows[keep].reshape(rows.shape[0], k)
+
+
+def filter_normals(own: np.ndarray, around: np.ndarray, weight: np.ndarray,
+                   max_angle: float) -> np.ndarray:
+    """The filtered normals (the rule in the module docstring).
+
+    Args:
+      own: (M, 3) float unit normals at the points.
+      around: (M, k, 3) float unit normals at each point's k nearest points.
+      weight: (M,) float in [0, 1], the gate's weight of the largest scale (0: unchanged).
+      max_angle: degrees in (0, 90); neighbours farther from `own` are left out.
+    Returns:
+      (M, 3) float32 unit normals; `own`'s rows where the weight is 0.
+    """
+    own = np.asarray(own, dtype=np.float64)
+    around = np.asarray(around, dtype=np.float64)
+    dot = np.einsum("mkc,mc->mk", around, own)
+    aligned = np.where(dot[..., None] < 0, -around, around)
+    keep = np.abs(dot) > np.cos(np.radians(max_angle))
+    mean = own + np.einsum("mk,mkc->mc", keep, aligned)
+    # Never zero: own is in the sum and every kept neighbour has a positive dot with it.
+    mean /= np.linalg.norm(mean, axis=1, keepdims=True)
+    w = np.clip(np.asarray(weight, dtype=np.float64), 0.0, 1.0)[:, None]
+    out = w * mean + (1.0 - w) * own
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+    # Weight 0 (a normal not from the network) keeps its value bit for bit.
+    return np.where(w > 0, out, own).astype(np.float32)

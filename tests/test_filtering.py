@@ -1,0 +1,119 @@
+"""The neighbour filter (inference.filtering) and its stage in inference.cloud_normals."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from jaxnormals import inference
+from jaxnormals.config import Config, validate
+from jaxnormals.errors import InputError
+from jaxnormals.evaluation.methods import model_method
+from jaxnormals.inference import filtering
+from jaxnormals.inference.stages import FLAT_PCA, NETWORK
+
+from .conftest import NO_TIERS, plane_cloud, predict_with, tiny_model_config
+
+FILTER = ("inference.filter_neighbours=8",)
+
+
+def _unit(v):
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _tilted(degrees: float, flip: bool = False) -> list[float]:
+    a = np.radians(degrees)
+    n = [np.sin(a), 0.0, np.cos(a)]
+    return [-x for x in n] if flip else n
+
+
+def test_the_rule_means_aligned_neighbours_within_the_angle_by_the_weight():
+    own = _unit([[0.0, 0.0, 1.0]] * 3)
+    # +10 degrees, -10 degrees given with the opposite sign, and a crease at 60 degrees.
+    around = np.array([[_tilted(10), _tilted(-10, flip=True), _tilted(60)]] * 3)
+    out = filtering.filter_normals(own, around, np.array([0.0, 1.0, 0.5]), max_angle=25)
+    np.testing.assert_array_equal(out[0], own[0])  # weight 0: unchanged
+    np.testing.assert_allclose(out[1], [0.0, 0.0, 1.0], atol=1e-7)  # the two cancel; 60 out
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, rtol=1e-6)
+    # Without the threshold the crease pulls the mean over, and half the weight half as far.
+    wide = filtering.filter_normals(own, around, np.array([0.0, 1.0, 0.5]), max_angle=89)
+    assert wide[1, 0] > 0.15 and 0 < wide[2, 0] < wide[1, 0]
+
+
+def test_the_neighbours_of_a_point_leave_out_the_point_even_behind_a_duplicate():
+    points = np.array([[0.0, 0, 0], [0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])
+    rows = filtering.neighbour_rows(cKDTree(points), points, np.array([0, 1, 3]), 2)
+    assert rows.shape == (3, 2)
+    assert 0 not in rows[0] and set(rows[0]) == {1, 2}
+    assert 1 not in rows[1] and set(rows[1]) == {0, 2}
+    assert 3 not in rows[2] and set(rows[2]) == {2, 4}
+
+
+def _noisy_plane(n=1500, seed=3):
+    rng = np.random.default_rng(seed)
+    return plane_cloud(n, seed=seed) + rng.normal(scale=0.01, size=(n, 3))
+
+
+def test_the_stage_is_the_rule_on_the_unfiltered_cloud_and_a_sparse_query_agrees(tiny_knn):
+    pts = _noisy_plane()
+    plain = predict_with(tiny_knn, pts, None, *NO_TIERS)
+    whole = predict_with(tiny_knn, pts, None, *NO_TIERS, *FILTER)
+    around = filtering.neighbour_rows(cKDTree(pts), pts, np.arange(len(pts)), 8)
+    # One scale: the gate's weight is 1 everywhere, so the whole mean is taken.
+    expected = filtering.filter_normals(plain.normals, plain.normals[around],
+                                        np.ones(len(pts)), 25.0)
+    np.testing.assert_allclose(whole.normals, expected, atol=1e-6)
+    assert np.abs(np.sum(whole.normals * plain.normals, axis=1)).min() < 0.9999
+    assert whole.summary["stages"][-1].startswith("filter: 100% (towards the mean of the 8")
+    # A sparse query is widened by its neighbours: the same normals as the whole cloud's.
+    query = np.array([5, 700, 3, 1499, 5])
+    sparse = predict_with(tiny_knn, pts, query, *NO_TIERS, *FILTER)
+    np.testing.assert_array_equal(sparse.normals, whole.normals[query])
+    assert sparse.normals.shape == (5, 3) and sparse.sources.shape == (5,)
+
+
+def test_two_scales_move_each_point_by_the_gate_weight_of_the_large_scale():
+    config = validate(dataclasses.replace(Config(), model=tiny_model_config(
+        scales=(0.03, 0.05), neighbourhood="knn", neighbours=(24, 48))))
+    model = inference.random_model(config, seed=1)
+    pts = _noisy_plane(900)
+    plain = predict_with(model, pts, None, *NO_TIERS)
+    weight = inference.run_network(model, pts).scale_weights[:, -1]
+    assert 0.05 < weight.min() and weight.max() < 0.95  # an untrained gate: mixed weights
+    around = filtering.neighbour_rows(cKDTree(pts), pts, np.arange(len(pts)), 8)
+    expected = filtering.filter_normals(plain.normals, plain.normals[around], weight, 25.0)
+    np.testing.assert_allclose(predict_with(model, pts, None, *NO_TIERS, *FILTER).normals,
+                               expected, atol=1e-6)
+
+
+def test_normals_from_a_classical_stage_are_left_as_they_are(tiny_knn):
+    pts = plane_cloud(1500, seed=4)  # one half flat, the other noisy
+    rough = pts[:, 0] > np.median(pts[:, 0])
+    pts[rough] += np.random.default_rng(0).normal(scale=0.02, size=(rough.sum(), 3))
+    tiers = ("inference.fast_variation=0.01",)
+    plain = predict_with(tiny_knn, pts, None, *tiers)
+    filtered = predict_with(tiny_knn, pts, None, *tiers, *FILTER)
+    flat, network = plain.sources == FLAT_PCA, plain.sources == NETWORK
+    assert flat.any() and network.any() and (plain.sources == filtered.sources).all()
+    np.testing.assert_array_equal(filtered.normals[flat], plain.normals[flat])
+    assert not np.array_equal(filtered.normals[network], plain.normals[network])
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("inference.filter_neighbours=-1", "filter_neighbours must be >= 0"),
+    ("inference.filter_angle=0", "filter_angle must be in (0, 90)"),
+    ("inference.filter_angle=90", "filter_angle must be in (0, 90)"),
+])
+def test_out_of_range_filter_settings_are_refused(tiny_knn, setting, message):
+    with pytest.raises(InputError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        predict_with(tiny_knn, plane_cloud(200), None, setting)
+
+
+def test_an_evaluated_model_with_the_filter_on_records_it(tiny_knn):
+    on = dataclasses.replace(tiny_knn, config=dataclasses.replace(
+        tiny_knn.config, inference=dataclasses.replace(tiny_knn.config.inference,
+                                                       filter_neighbours=12)))
+    assert "filter" not in model_method(tiny_knn).fingerprint
+    assert model_method(on).fingerprint["filter"] == [12, 25.0]
