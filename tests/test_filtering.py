@@ -117,3 +117,10 @@ def test_an_evaluated_model_with_the_filter_on_records_it(tiny_knn):
                                                        filter_neighbours=12)))
     assert "filter" not in model_method(tiny_knn).fingerprint
     assert model_method(on).fingerprint["filter"] == [12, 25.0]
+
+
+def test_ball_patches_say_the_filter_is_off(tiny):
+    result = predict_with(tiny, _noisy_plane(400), None, *NO_TIERS, *FILTER)
+    assert result.summary["stages"][-1] == "filter: off (it needs knn patches; these are balls)"
+    plain = predict_with(tiny, _noisy_plane(400), None, *NO_TIERS)
+    np.testing.assert_array_equal(result.normals, plain.normals)

@@ -410,7 +410,13 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
         (settings.fast_neighbours, settings.fast_variation, FLAT_PCA),
         (settings.wide_neighbours, settings.wide_variation, WIDE_PCA)) if t > 0 and n >= k]
     result = _finish(query.size, results, summary, tiers)
-    return result if widened is None else _filtered(result, widened, run.large_weight, settings)
+    if widened is not None:
+        return _filtered(result, widened, run.large_weight, settings)
+    if settings.filter_neighbours > 0:  # asked for, but it cannot run here
+        why = ("it needs knn patches; these are balls" if sampler.neighbourhood != "knn"
+               else f"the cloud has no more than {settings.filter_neighbours} points")
+        result.summary["stages"].append(f"filter: off ({why})")
+    return result
 
 
 @dataclasses.dataclass(frozen=True)
