@@ -11,6 +11,9 @@ of them (returns their positions, normals and sources) and reports one line of t
     shared      knn models: the network at every share_stride-th point (the anchors), their
                 agreeing mean between them, the network where they disagree (`sharing`)
     network     the network (`run_network`) at every point left
+    filter      then, where inference.filter_neighbours > 0 (knn models), each network normal
+                moved towards its neighbours' (`filtering`); a sparse query is first widened
+                by its points' neighbours, and only the asked points are returned
 
 A stage whose threshold is 0 does not run (the exact preset turns every classical stage off).
 Where the network runs, a knn model's normal is exactly the full network's: a knn patch
