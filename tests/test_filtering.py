@@ -124,3 +124,13 @@ def test_ball_patches_say_the_filter_is_off(tiny):
     assert result.summary["stages"][-1] == "filter: off (it needs knn patches; these are balls)"
     plain = predict_with(tiny, _noisy_plane(400), None, *NO_TIERS)
     np.testing.assert_array_equal(result.normals, plain.normals)
+
+
+def test_the_filter_runs_in_pieces_to_the_same_result(tiny_knn, monkeypatch):
+    from jaxnormals.inference import stages
+
+    pts = _noisy_plane()
+    whole = predict_with(tiny_knn, pts, None, *NO_TIERS, *FILTER)
+    monkeypatch.setattr(stages, "FILTER_PIECE", 100)  # 15 pieces
+    np.testing.assert_array_equal(
+        predict_with(tiny_knn, pts, None, *NO_TIERS, *FILTER).normals, whole.normals)

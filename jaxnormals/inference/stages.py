@@ -63,6 +63,8 @@ TIER_PIECE = 65_536
 TIER_PROBE = 4096
 TIER_PROBE_FROM = 16 * TIER_PROBE
 TIER_MIN_SHARE = 0.01
+# Query points per piece of the neighbour filter (its (piece, k, 3) arrays stay small).
+FILTER_PIECE = 65_536
 
 
 @dataclasses.dataclass(frozen=True)
@@ -449,8 +451,12 @@ def _filtered(result: CloudNormals, widened: _Widened, large_weight: np.ndarray,
               settings: InferenceConfig) -> CloudNormals:
     """`result` (on the widened query) filtered at the asked points, and only those."""
     asked = widened.asked
-    normals = filtering.filter_normals(result.normals[asked], result.normals[widened.around],
-                                       large_weight[asked], settings.filter_angle)
+    normals = np.empty((asked.size, 3), dtype=np.float32)
+    for start in range(0, asked.size, FILTER_PIECE):  # bounded memory: (piece, k, 3) at once
+        rows = slice(start, start + FILTER_PIECE)
+        normals[rows] = filtering.filter_normals(
+            result.normals[asked[rows]], result.normals[widened.around[rows]],
+            large_weight[asked[rows]], settings.filter_angle)
     sources = result.sources[asked]
     moved = float(np.mean(large_weight[asked] > 0))
     line = (f"filter: {_percent(moved)} (towards the mean of the {settings.filter_neighbours} "
