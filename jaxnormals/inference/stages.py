@@ -375,7 +375,7 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
         stage = classical_stage(points, query, name=name)
         summary = {"rule": "classical", "radii": [], "points": [], "patches": "none",
                    "warnings": warnings}
-        return _finish(query.size, [stage], summary, [])
+        return _finish(*_assembled(query.size, [stage]), [stage.line], summary, [])
     if counts is not None and max(counts) > n:
         warnings.append(f"the patches of {' and '.join(map(str, counts))} nearest points are "
                         f"clamped to the cloud's {n} points")
@@ -414,14 +414,17 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
     tiers = [(k, t, source) for k, t, source in (
         (settings.fast_neighbours, settings.fast_variation, FLAT_PCA),
         (settings.wide_neighbours, settings.wide_variation, WIDE_PCA)) if t > 0 and n >= k]
-    result = _finish(query.size, results, summary, tiers)
-    if widened is not None:
-        return _filtered(result, widened, run.large_weight, settings)
-    if settings.filter_neighbours > 0:  # asked for, but it cannot run here
+    normals, sources = _assembled(query.size, results)
+    lines = [r.line for r in results]
+    if widened is not None:  # filtered at the asked points, and only those returned
+        normals = _filtered(normals, widened, run.large_weight, settings)
+        sources = sources[widened.asked]
+        lines.append(_filter_line(widened, run.large_weight, settings))
+    elif settings.filter_neighbours > 0:  # asked for, but it cannot run here
         why = ("it needs knn patches; these are balls" if sampler.neighbourhood != "knn"
                else f"the cloud has no more than {settings.filter_neighbours} points")
-        result.summary["stages"].append(f"filter: off ({why})")
-    return result
+        lines.append(f"filter: off ({why})")
+    return _finish(normals, sources, lines, summary, tiers)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -447,36 +450,30 @@ def _widen_for_filter(sampler: PatchSampler, query: np.ndarray,
     return _Widened(every, inverse[:query.size], inverse[query.size:].reshape(around.shape))
 
 
-def _filtered(result: CloudNormals, widened: _Widened, large_weight: np.ndarray,
-              settings: InferenceConfig) -> CloudNormals:
-    """`result` (on the widened query) filtered at the asked points, and only those."""
+def _filtered(normals: np.ndarray, widened: _Widened, large_weight: np.ndarray,
+              settings: InferenceConfig) -> np.ndarray:
+    """(M, 3) the widened query's (R, 3) `normals` filtered at the asked points."""
     asked = widened.asked
-    normals = np.empty((asked.size, 3), dtype=np.float32)
+    out = np.empty((asked.size, 3), dtype=np.float32)
     for start in range(0, asked.size, FILTER_PIECE):  # bounded memory: (piece, k, 3) at once
         rows = slice(start, start + FILTER_PIECE)
-        normals[rows] = filtering.filter_normals(
-            result.normals[asked[rows]], result.normals[widened.around[rows]],
-            large_weight[asked[rows]], settings.filter_angle)
-    sources = result.sources[asked]
-    moved = float(np.mean(large_weight[asked] > 0))
-    line = (f"filter: {_percent(moved)} (towards the mean of the {settings.filter_neighbours} "
-            f"nearest normals within {settings.filter_angle:g} degrees, by the gate's weight "
-            f"of the large scale; {widened.query.size} points predicted for "
-            f"{asked.size})")
-    shares = source_shares(sources)
-    summary = dict(result.summary, stages=[*result.summary["stages"], line], shares=shares,
-                   sources_text=_sources_text(shares),
-                   shared_share=shares.get("shared", 0.0))
-    ran = (FLAT_PCA, WIDE_PCA)[:len(result.summary["fast_tiers"])]  # in this order only
-    summary["fast_shares"] = [shares.get(SOURCE_NAMES[s], 0.0) for s in ran]
-    summary["fast_share"] = float(sum(summary["fast_shares"]))
-    return CloudNormals(normals, sources, SOURCE_NAMES, summary)
+        out[rows] = filtering.filter_normals(normals[asked[rows]],
+                                             normals[widened.around[rows]],
+                                             large_weight[asked[rows]], settings.filter_angle)
+    return out
 
 
-def _finish(m: int, results: list[StageResult], summary: dict[str, Any],
-            tiers: list[tuple[int, float, int]]) -> CloudNormals:
-    """The stages' answers put together, and the summary (`tiers`: the flat-PCA stages that
-    ran, as (k, threshold, source))."""
+def _filter_line(widened: _Widened, large_weight: np.ndarray,
+                 settings: InferenceConfig) -> str:
+    moved = float(np.mean(large_weight[widened.asked] > 0))
+    return (f"filter: {_percent(moved)} (towards the mean of the "
+            f"{settings.filter_neighbours} nearest normals within {settings.filter_angle:g} "
+            f"degrees, by the gate's weight of the large scale; {widened.query.size} points "
+            f"predicted for {widened.asked.size})")
+
+
+def _assembled(m: int, results: list[StageResult]) -> tuple[np.ndarray, np.ndarray]:
+    """The stages' answers put together: (m, 3) float32 normals, (m,) int8 sources."""
     normals = np.empty((m, 3), dtype=np.float32)
     sources = np.full(m, -1, dtype=np.int8)
     for result in results:
@@ -484,9 +481,15 @@ def _finish(m: int, results: list[StageResult], summary: dict[str, Any],
         sources[result.taken] = result.sources
     if (sources < 0).any():  # a stage that answered nothing left nothing behind
         raise AssertionError("a query point was answered by no stage")
+    return normals, sources
+
+
+def _finish(normals: np.ndarray, sources: np.ndarray, lines: list[str],
+            summary: dict[str, Any], tiers: list[tuple[int, float, int]]) -> CloudNormals:
+    """The result and its summary: the stages' `lines`, the shares of `sources` (`tiers`:
+    the flat-PCA stages that ran, as (k, threshold, source))."""
     shares = source_shares(sources)
-    summary = dict(summary, stages=[r.line for r in results], shares=shares,
-                   sources_text=_sources_text(shares))
+    summary = dict(summary, stages=lines, shares=shares, sources_text=_sources_text(shares))
     summary["fast_shares"] = [shares.get(SOURCE_NAMES[s], 0.0) for _, _, s in tiers]
     summary["fast_tiers"] = [[k, t] for k, t, _ in tiers]
     summary["fast_share"] = float(sum(summary["fast_shares"]))
