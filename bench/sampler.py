@@ -33,17 +33,31 @@ from jaxnormals.sampling import PatchSampler
 
 
 def machine() -> str:
-    """CPU model and core count, e.g. ``Intel(R) Xeon(R) Processor, 2 cores``."""
-    model = platform.processor() or platform.machine()
+    """CPU model, its widest matrix/vector feature and core count, e.g. ``AMD EPYC (AVX2
+    only), 2 cores, numpy 2.4.6``: the kinds these machines come in differ in speed and in
+    the last bits of float32 results, so every figure names its kind."""
+    model, flags = platform.processor() or platform.machine(), set()
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
-                if line.startswith("model name"):
+                if line.startswith("model name") and not flags:
                     model = line.split(":", 1)[1].strip()
+                elif line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
                     break
     except OSError:
         pass
-    return f"{model}, {os.cpu_count()} cores, numpy {np.__version__}"
+    return f"{model}{cpu_kind(flags)}, {os.cpu_count()} cores, numpy {np.__version__}"
+
+
+def cpu_kind(flags: set[str]) -> str:
+    """" (AMX)", " (AVX512-BF16)", " (AVX-512)", " (AVX2 only)" or "" from /proc/cpuinfo's
+    flags."""
+    for flag, kind in (("amx_tile", "AMX"), ("avx512_bf16", "AVX512-BF16"),
+                       ("avx512f", "AVX-512"), ("avx2", "AVX2 only")):
+        if flag in flags:
+            return f" ({kind})"
+    return ""
 
 
 def noisy_sphere(n: int, *, sigma: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
