@@ -131,7 +131,7 @@ class Preset(enum.Enum):
 
     EXACT = "exact"        # the network at every point
     BALANCED = "balanced"  # the model's inference settings (flat PCA, the shared tier)
-    FAST = "fast"          # balanced, and the wide flat-PCA tier on (noisy dense scans)
+    FAST = "fast"          # balanced, the wide flat-PCA tier on, the filter off (speed)
 
 
 class Orient(enum.Enum):
@@ -258,8 +258,10 @@ class PredictOptions:
         if self.preset is Preset.EXACT:
             resolved = dataclasses.replace(model, fast_variation=0.0, wide_variation=0.0,
                                            share_angle=0.0)
-        elif self.preset is Preset.FAST and model.wide_variation <= 0:
-            resolved = dataclasses.replace(model, wide_variation=FAST_WIDE_VARIATION)
+        elif self.preset is Preset.FAST:
+            resolved = dataclasses.replace(
+                model, filter_neighbours=0, wide_variation=model.wide_variation
+                if model.wide_variation > 0 else FAST_WIDE_VARIATION)
         else:
             resolved = model
         try:

@@ -134,3 +134,19 @@ def test_the_filter_runs_in_pieces_to_the_same_result(tiny_knn, monkeypatch):
     monkeypatch.setattr(stages, "FILTER_PIECE", 100)  # 15 pieces
     np.testing.assert_array_equal(
         predict_with(tiny_knn, pts, None, *NO_TIERS, *FILTER).normals, whole.normals)
+
+
+def test_the_fast_preset_turns_a_models_filter_off_unless_set_again(tiny_knn):
+    on = dataclasses.replace(tiny_knn, config=dataclasses.replace(
+        tiny_knn.config, inference=dataclasses.replace(tiny_knn.config.inference,
+                                                       filter_neighbours=8)))
+    pts = _noisy_plane()
+    balanced = predict_with(on, pts, None, *NO_TIERS)
+    fast = predict_with(on, pts, None, *NO_TIERS, preset="fast")
+    again = predict_with(on, pts, None, *NO_TIERS, *FILTER, preset="fast")
+    assert balanced.summary["stages"][-1].startswith("filter: ")
+    assert not any(line.startswith("filter") for line in fast.summary["stages"])
+    np.testing.assert_array_equal(fast.normals, predict_with(tiny_knn, pts, None,
+                                                             *NO_TIERS, preset="fast").normals)
+    assert again.summary["stages"][-1].startswith("filter: ")
+    assert not np.array_equal(again.normals, fast.normals)
