@@ -222,9 +222,9 @@ class InferenceConfig:
     # The neighbour filter (inference.filtering), after every other stage: a point's normal
     # moves towards the sign-aligned mean of its own and those of its filter_neighbours
     # nearest points that lie within filter_angle degrees of it, by the gate's weight of the
-    # model's largest scale at that point (the network's points only). A sparse query is
-    # widened by its points' neighbours (up to 1 + filter_neighbours times the patches).
-    # 0 = off.
+    # model's largest scale at that point (the network's points only), wherever those
+    # neighbours are all in the query (a whole cloud; not a sparse query's points).
+    # 0 = off (a new model's default; the shipped weights have 12; the fast preset sets 0).
     filter_neighbours: int = 0
     filter_angle: float = 25.0
     # The network's compute dtype in prediction: "model" (model.dtype), "float32",

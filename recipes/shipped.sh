@@ -93,6 +93,12 @@ train knn3 --init-from $RUNS/knn2 "${KNN_64_256[@]}"
 #    (at 0.016) for noisy dense scans. Prediction computes in bfloat16 where the hardware's
 #    bf16 matmuls are fast (inference.dtype auto: a GPU, a CPU with AMX or AVX512-BF16),
 #    float32 elsewhere.
+#    The neighbour filter (inference.filter_neighbours = 12, filter_angle 25 degrees: each
+#    network normal moved towards its 12 nearest normals within 25 degrees, by the gate's
+#    weight of the large scale) was chosen on validation by `bench/inference_variants.py`
+#    and checked on whole validation clouds by `bench/whole_cloud.py` (MODEL_CARD.md, "After
+#    stage 11"); `--preset fast` turns it off.
 jaxnormals export $RUNS/knn3 -o "$SHIPPED" --set inference.fast_variation=0.004 \
-    --set inference.dtype=auto --set inference.share_angle=16
+    --set inference.dtype=auto --set inference.share_angle=16 \
+    --set inference.filter_neighbours=12
 echo "shipped: $SHIPPED"

@@ -56,7 +56,7 @@ def _noisy_plane(n=1500, seed=3):
     return plane_cloud(n, seed=seed) + rng.normal(scale=0.01, size=(n, 3))
 
 
-def test_the_stage_is_the_rule_on_the_unfiltered_cloud_and_a_sparse_query_agrees(tiny_knn):
+def test_the_stage_is_the_rule_where_the_query_holds_every_neighbour(tiny_knn):
     pts = _noisy_plane()
     plain = predict_with(tiny_knn, pts, None, *NO_TIERS)
     whole = predict_with(tiny_knn, pts, None, *NO_TIERS, *FILTER)
@@ -67,11 +67,19 @@ def test_the_stage_is_the_rule_on_the_unfiltered_cloud_and_a_sparse_query_agrees
     np.testing.assert_allclose(whole.normals, expected, atol=1e-6)
     assert np.abs(np.sum(whole.normals * plain.normals, axis=1)).min() < 0.9999
     assert whole.summary["stages"][-1].startswith("filter: 100% (towards the mean of the 8")
-    # A sparse query is widened by its neighbours: the same normals as the whole cloud's.
+    # A sparse query adds no patch: its points keep the network's normals.
     query = np.array([5, 700, 3, 1499, 5])
     sparse = predict_with(tiny_knn, pts, query, *NO_TIERS, *FILTER)
-    np.testing.assert_array_equal(sparse.normals, whole.normals[query])
+    np.testing.assert_array_equal(sparse.normals, plain.normals[query])
     assert sparse.normals.shape == (5, 3) and sparse.sources.shape == (5,)
+    assert sparse.summary["stages"][-1].startswith("filter: 0% (no asked point has its 8")
+    # A query without some points: filtered exactly where the 8 nearest are all asked.
+    asked = np.setdiff1d(np.arange(len(pts)), np.arange(0, len(pts), 7))
+    part = predict_with(tiny_knn, pts, asked, *NO_TIERS, *FILTER)
+    complete = np.isin(around[asked], asked).all(axis=1)
+    assert 0 < complete.sum() < asked.size
+    np.testing.assert_allclose(part.normals[complete], whole.normals[asked[complete]], atol=1e-6)
+    np.testing.assert_array_equal(part.normals[~complete], plain.normals[asked[~complete]])
 
 
 def test_two_scales_move_each_point_by_the_gate_weight_of_the_large_scale():
@@ -117,6 +125,25 @@ def test_an_evaluated_model_with_the_filter_on_records_it(tiny_knn):
                                                        filter_neighbours=12)))
     assert "filter" not in model_method(tiny_knn).fingerprint
     assert model_method(on).fingerprint["filter"] == [12, 25.0]
+
+
+def test_evaluation_filters_as_the_exact_preset_does(tiny_knn):
+    from jaxnormals.evaluation.methods import EvalCloud
+    from jaxnormals.io.pcpnet import PCPNetShape
+
+    on = dataclasses.replace(tiny_knn, config=dataclasses.replace(
+        tiny_knn.config, inference=dataclasses.replace(tiny_knn.config.inference,
+                                                       filter_neighbours=8)))
+    pts = _noisy_plane().astype(np.float32)
+    cloud = PCPNetShape(name="plane", points=pts, normals=None, curvatures=None, pidx=None)
+    every, sparse = np.arange(len(pts)), np.array([3, 500, 1200])
+    method = model_method(on)
+    np.testing.assert_allclose(
+        method.predict(EvalCloud(cloud, every)).normals,
+        predict_with(on, pts, None, preset="exact").normals, atol=1e-6)
+    np.testing.assert_array_equal(  # a sparse query: the network's own normals
+        method.predict(EvalCloud(cloud, sparse)).normals,
+        inference.run_network(tiny_knn, pts, sparse).normals)
 
 
 def test_ball_patches_say_the_filter_is_off(tiny):

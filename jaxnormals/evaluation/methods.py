@@ -272,9 +272,10 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
     """A trained (or random) :class:`jaxnormals.inference.Model` as a method.
 
     Predictions come from ``jaxnormals.inference.run_network`` (the network at every
-    evaluated point); a model whose ``inference.filter_neighbours`` is on gets its normals
-    from ``inference.cloud_normals`` with the exact preset (the network everywhere, then
-    the neighbour filter, `inference.filtering`). The cloud's ground-truth normals are passed
+    evaluated point); a model whose ``inference.filter_neighbours`` is on then gets the
+    neighbour filter (`inference.filtering.filter_query`) as ``inference.cloud_normals``
+    runs it with the exact preset: where a point's nearest points are all evaluated too
+    (``--all-points``), not at a sparse ``.pidx`` query. The cloud's ground-truth normals are passed
     along (when it has them and M <= ``MAX_PLANE_POINTS``) so that the
     LPFC labels and point logits come back for the plane-classification accuracy.
 
@@ -290,24 +291,25 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
     """
     from jaxnormals import inference  # deferred: importing JAX is not needed for baselines
     from jaxnormals.config import thetas_of
-    from jaxnormals.options import PredictOptions
+    from jaxnormals.inference import filtering
 
     mc, settings = model.config.model, model.config.inference
     name = name or str(model.name or "model")
-    filtered = settings.filter_neighbours > 0
-    exact = PredictOptions(preset="exact", batch_size=batch_size, seed=seed)
+    filtered = settings.filter_neighbours > 0 and mc.neighbourhood == "knn"
 
     def predict(ec: EvalCloud) -> MethodOutput:
         gt = ec.cloud.normals
         if gt is not None and ec.query_indices.size > MAX_PLANE_POINTS:
             gt = None
-        pred = inference.run_network(model, ec.cloud.points, ec.query_indices, normals=gt,
-                                     batch_size=batch_size, seed=seed, name=ec.cloud.name)
+        points, query = ec.cloud.points, ec.query_indices
+        sampler = model.sampler(points, gt, name=ec.cloud.name)
+        pred = inference.run_network(model, points, query, normals=gt, batch_size=batch_size,
+                                     seed=seed, name=ec.cloud.name, sampler=sampler)
         normals = pred.normals
-        if filtered:  # the network everywhere, then the model's neighbour filter
-            normals = inference.cloud_normals(
-                model, ec.cloud.points, exact, query_indices=ec.query_indices,
-                name=ec.cloud.name).normals
+        if filtered and len(points) > settings.filter_neighbours:
+            normals, _ = filtering.filter_query(
+                sampler.tree, sampler.points, query, normals, pred.scale_weights[:, -1],
+                settings.filter_neighbours, settings.filter_angle)
         return MethodOutput(normals=normals, selected_scale=pred.selected_scale,
                             point_logits=pred.point_logits, plane_labels=pred.plane_labels)
 

@@ -10,8 +10,12 @@ scale (near 0 on clean surfaces, where the small scale wins; near 1 under noise)
     filtered_p = unit(w_p * mean_p + (1 - w_p) * n_p)
 
 Points whose normal did not come from the network (flat PCA, shared) have w = 0 and keep
-theirs. The figures that chose it (MODEL_CARD.md, "After stage 11") are from
-`bench/inference_variants.py`, which computes the same rule.
+theirs. The filter reads only normals the query computes anyway (`filter_query`): a point is
+filtered where its k nearest cloud points are all in the query (every point of a whole
+cloud), and keeps its normal elsewhere (a sparse query, such as a benchmark's `.pidx`
+points, the edge of a cropped query), so it never adds a patch. The figures that chose it
+(MODEL_CARD.md, "After stage 11") are from `bench/inference_variants.py`, which computes the
+same rule.
 """
 
 from __future__ import annotations
@@ -67,3 +71,34 @@ def filter_normals(own: np.ndarray, around: np.ndarray, weight: np.ndarray,
     out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
     # Weight 0 (a normal not from the network) keeps its value bit for bit.
     return np.where(w > 0, out, own).astype(np.float32)
+
+
+def filter_query(tree: cKDTree, points: np.ndarray, query: np.ndarray, normals: np.ndarray,
+                 weight: np.ndarray, k: int, max_angle: float, *, piece: int = 65_536
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The rule at every query point whose `k` nearest cloud points are all in the query.
+
+    Args:
+      tree: the cloud's cKDTree.
+      points: (N, 3) the cloud, N > k.
+      query: (M,) int cloud indices the normals are at.
+      normals: (M, 3) float unit normals at the query points.
+      weight: (M,) float in [0, 1], the gate's weight of the largest scale (0: unchanged).
+      k: neighbours, >= 1.
+      max_angle: degrees in (0, 90).
+      piece: query points filtered at once (bounded memory: (piece, k, 3) floats).
+    Returns:
+      ((M, 3) float32 normals, (M,) bool: which points had their k nearest in the query).
+    """
+    position = np.full(len(points), -1, dtype=np.int64)
+    position[query] = np.arange(query.size)
+    out = np.array(normals, dtype=np.float32)
+    complete = np.zeros(query.size, dtype=bool)
+    for start in range(0, query.size, piece):
+        rows = np.arange(start, min(start + piece, query.size))
+        around = position[neighbour_rows(tree, points, query[rows], k)]
+        full = (around >= 0).all(axis=1)
+        rows, around = rows[full], around[full]
+        out[rows] = filter_normals(normals[rows], normals[around], weight[rows], max_angle)
+        complete[rows] = True
+    return out, complete

@@ -11,9 +11,10 @@ of them (returns their positions, normals and sources) and reports one line of t
     shared      knn models: the network at every share_stride-th point (the anchors), their
                 agreeing mean between them, the network where they disagree (`sharing`)
     network     the network (`run_network`) at every point left
-    filter      then, where inference.filter_neighbours > 0 (knn models), each network normal
-                moved towards its neighbours' (`filtering`); a sparse query is first widened
-                by its points' neighbours, and only the asked points are returned
+    filter      then, where inference.filter_neighbours > 0 (knn models; the shipped weights,
+                not the fast preset), each network normal moved towards its neighbours'
+                (`filtering`) where those are all in the query (a whole cloud: everywhere;
+                a sparse query keeps the network's normals; no patch is added)
 
 A stage whose threshold is 0 does not run (the exact preset turns every classical stage off).
 Where the network runs, a knn model's normal is exactly the full network's: a knn patch
@@ -383,9 +384,8 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
                             checked=True)
     summary = neighbourhood_summary(sampler, hood)
     summary["warnings"] = warnings + summary["warnings"]
-    widened = _widen_for_filter(sampler, query, settings)
-    if widened is not None:
-        query = widened.query
+    filtered = (settings.filter_neighbours > 0 and sampler.neighbourhood == "knn"
+                and n > settings.filter_neighbours)
     split = across_processes and jax.process_count() > 1
     label = None if name is None else os.fspath(name)
     bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=label or "predict",
@@ -393,7 +393,7 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
     run = _Run(points=sampler.points, tree=sampler.tree, rank=sampler.leaf_rank, query=query,
                bar=bar, name=name, split=split, overridden=hood.rule is not Rule.MODEL,
                model=model, sampler=sampler, settings=settings, options=options,
-               large_weight=None if widened is None else np.zeros(query.size, np.float32))
+               large_weight=np.zeros(query.size, np.float32) if filtered else None)
     stages: list[Callable[[np.ndarray], StageResult]] = [
         lambda left: flat_pca_stage(run, left, k=settings.fast_neighbours,
                                     threshold=settings.fast_variation, source=FLAT_PCA),
@@ -416,10 +416,11 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
         (settings.wide_neighbours, settings.wide_variation, WIDE_PCA)) if t > 0 and n >= k]
     normals, sources = _assembled(query.size, results)
     lines = [r.line for r in results]
-    if widened is not None:  # filtered at the asked points, and only those returned
-        normals = _filtered(normals, widened, run.large_weight, settings)
-        sources = sources[widened.asked]
-        lines.append(_filter_line(widened, run.large_weight, settings))
+    if filtered:
+        normals, complete = filtering.filter_query(
+            sampler.tree, sampler.points, query, normals, run.large_weight,
+            settings.filter_neighbours, settings.filter_angle, piece=FILTER_PIECE)
+        lines.append(_filter_line(complete, run.large_weight, settings))
     elif settings.filter_neighbours > 0:  # asked for, but it cannot run here
         why = ("it needs knn patches; these are balls" if sampler.neighbourhood != "knn"
                else f"the cloud has no more than {settings.filter_neighbours} points")
@@ -427,49 +428,16 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
     return _finish(normals, sources, lines, summary, tiers)
 
 
-@dataclasses.dataclass(frozen=True)
-class _Widened:
-    """The query the stages run on when the neighbour filter is on: the asked points and
-    their neighbours (`query`, sorted), and where the asked points (`asked`, (M,)) and each
-    one's neighbours (`around`, (M, k)) lie in it."""
-
-    query: np.ndarray
-    asked: np.ndarray
-    around: np.ndarray
-
-
-def _widen_for_filter(sampler: PatchSampler, query: np.ndarray,
-                      settings: InferenceConfig) -> _Widened | None:
-    """The widened query of the neighbour filter, or None where it is off (0 neighbours,
-    ball patches, or a cloud of no more points than the filter's neighbours)."""
-    k = settings.filter_neighbours
-    if k <= 0 or sampler.neighbourhood != "knn" or sampler.num_cloud_points <= k:
-        return None
-    around = filtering.neighbour_rows(sampler.tree, sampler.points, query, k)
-    every, inverse = np.unique(np.concatenate([query, around.ravel()]), return_inverse=True)
-    return _Widened(every, inverse[:query.size], inverse[query.size:].reshape(around.shape))
-
-
-def _filtered(normals: np.ndarray, widened: _Widened, large_weight: np.ndarray,
-              settings: InferenceConfig) -> np.ndarray:
-    """(M, 3) the widened query's (R, 3) `normals` filtered at the asked points."""
-    asked = widened.asked
-    out = np.empty((asked.size, 3), dtype=np.float32)
-    for start in range(0, asked.size, FILTER_PIECE):  # bounded memory: (piece, k, 3) at once
-        rows = slice(start, start + FILTER_PIECE)
-        out[rows] = filtering.filter_normals(normals[asked[rows]],
-                                             normals[widened.around[rows]],
-                                             large_weight[asked[rows]], settings.filter_angle)
-    return out
-
-
-def _filter_line(widened: _Widened, large_weight: np.ndarray,
+def _filter_line(complete: np.ndarray, large_weight: np.ndarray,
                  settings: InferenceConfig) -> str:
-    moved = float(np.mean(large_weight[widened.asked] > 0))
-    return (f"filter: {_percent(moved)} (towards the mean of the "
-            f"{settings.filter_neighbours} nearest normals within {settings.filter_angle:g} "
-            f"degrees, by the gate's weight of the large scale; {widened.query.size} points "
-            f"predicted for {widened.asked.size})")
+    k = settings.filter_neighbours
+    if not complete.any():
+        return (f"filter: 0% (no asked point has its {k} nearest points in the query: a "
+                f"sparse query keeps the network's normals)")
+    moved = float(np.mean(complete & (large_weight > 0)))
+    return (f"filter: {_percent(moved)} (towards the mean of the {k} nearest normals within "
+            f"{settings.filter_angle:g} degrees, by the gate's weight of the large scale; "
+            f"where the {k} nearest points are all in the query)")
 
 
 def _assembled(m: int, results: list[StageResult]) -> tuple[np.ndarray, np.ndarray]:
