@@ -124,7 +124,7 @@ def test_an_evaluated_model_with_the_filter_on_records_it(tiny_knn):
         tiny_knn.config, inference=dataclasses.replace(tiny_knn.config.inference,
                                                        filter_neighbours=12)))
     assert "filter" not in model_method(tiny_knn).fingerprint
-    assert model_method(on).fingerprint["filter"] == [12, 25.0]
+    assert model_method(on).fingerprint["filter"] == [12, 25.0, "complete"]
 
 
 def test_evaluation_filters_as_the_exact_preset_does(tiny_knn):

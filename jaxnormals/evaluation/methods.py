@@ -328,7 +328,10 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
           "scales": list(mc.scales), "num_points": int(mc.num_points),
           "batch_size": int(batch_size), "seed": int(seed)}
     if filtered:
-        fp["filter"] = [int(settings.filter_neighbours), float(settings.filter_angle)]
+        # "complete": filtered where the neighbours are all evaluated (results cached by the
+        # earlier stage, which predicted the neighbours of a sparse query, do not match).
+        fp["filter"] = [int(settings.filter_neighbours), float(settings.filter_angle),
+                        "complete"]
     return Method(name=name, predict=predict, fingerprint=fp,
                   scales=tuple(float(s) for s in mc.scales) if len(mc.scales) > 1 else None,
                   plane_classifier=mc.plane_classifier,
