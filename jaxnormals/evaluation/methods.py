@@ -275,9 +275,9 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
     evaluated point); a model whose ``inference.filter_neighbours`` is on then gets the
     neighbour filter (`inference.filtering.filter_query`) as ``inference.cloud_normals``
     runs it with the exact preset: where a point's nearest points are all evaluated too
-    (``--all-points``), not at a sparse ``.pidx`` query. The cloud's ground-truth normals are passed
-    along (when it has them and M <= ``MAX_PLANE_POINTS``) so that the
-    LPFC labels and point logits come back for the plane-classification accuracy.
+    (``--all-points``), not at a sparse ``.pidx`` query. The cloud's ground-truth normals
+    are passed along (when it has them and M <= ``MAX_PLANE_POINTS``) so that the LPFC
+    labels and point logits come back for the plane-classification accuracy.
 
     Args:
       model: a ``jaxnormals.inference.Model``.
@@ -295,7 +295,6 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
 
     mc, settings = model.config.model, model.config.inference
     name = name or str(model.name or "model")
-    filtered = settings.filter_neighbours > 0 and mc.neighbourhood == "knn"
 
     def predict(ec: EvalCloud) -> MethodOutput:
         gt = ec.cloud.normals
@@ -306,7 +305,7 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         pred = inference.run_network(model, points, query, normals=gt, batch_size=batch_size,
                                      seed=seed, name=ec.cloud.name, sampler=sampler)
         normals = pred.normals
-        if filtered and len(points) > settings.filter_neighbours:
+        if filtering.runs_on(settings.filter_neighbours, sampler.neighbourhood, len(points)):
             normals, _ = filtering.filter_query(
                 sampler.tree, sampler.points, query, normals, pred.scale_weights[:, -1],
                 settings.filter_neighbours, settings.filter_angle)
@@ -327,7 +326,7 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
           "variables_sha1": _digest(model.variables),
           "scales": list(mc.scales), "num_points": int(mc.num_points),
           "batch_size": int(batch_size), "seed": int(seed)}
-    if filtered:
+    if settings.filter_neighbours > 0 and mc.neighbourhood == "knn":
         # "complete": filtered where the neighbours are all evaluated (results cached by the
         # earlier stage, which predicted the neighbours of a sparse query, do not match).
         fp["filter"] = [int(settings.filter_neighbours), float(settings.filter_angle),

@@ -24,6 +24,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
+def runs_on(k: int, neighbourhood: str, num_points: int) -> bool:
+    """Whether the filter of `k` neighbours runs on a cloud of `num_points` points cut into
+    `neighbourhood` patches ("knn", "radius", "bbox"): it needs the gate's weights of knn
+    patches and a cloud of more than k points."""
+    return k > 0 and neighbourhood == "knn" and num_points > k
+
+
 def neighbour_rows(tree: cKDTree, points: np.ndarray, centres: np.ndarray, k: int
                    ) -> np.ndarray:
     """(M, k) int64 indices of the `k` nearest cloud points of each centre, itself excluded

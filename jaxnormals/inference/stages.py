@@ -384,8 +384,7 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
                             checked=True)
     summary = neighbourhood_summary(sampler, hood)
     summary["warnings"] = warnings + summary["warnings"]
-    filtered = (settings.filter_neighbours > 0 and sampler.neighbourhood == "knn"
-                and n > settings.filter_neighbours)
+    filtered = filtering.runs_on(settings.filter_neighbours, sampler.neighbourhood, n)
     split = across_processes and jax.process_count() > 1
     label = None if name is None else os.fspath(name)
     bar = tqdm(total=query.size, unit="pt", disable=not progress, desc=label or "predict",
