@@ -95,7 +95,7 @@ def cloud_variants(model, others, cloud, args) -> dict[str, np.ndarray]:
             sampler = model.sampler(cloud.points, neighbours=k)
             total += aligned(own, run_network(model, cloud.points, query, sampler=sampler).normals)
         out["tta"] = total
-    large = pred.scale_weights[inverse[:, 0], -1]
+    large = filtering.filter_weight(pred.scale_weights)[inverse[:, 0]]
     for k in args.filter_neighbours:
         for angle in args.filter_angles:
             around = field[:, 1:k + 1]

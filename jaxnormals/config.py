@@ -178,6 +178,10 @@ class TrainConfig:
     normal_loss: str = "euclidean"
     # Weight of L_main; 0 trains without the LPFC term (the ablation).
     plane_loss_weight: float = 1.0
+    # Weight of each subnetwork's own normal loss, unweighted by the gate (mean over scales),
+    # added to the paper's gate-weighted one: every scale keeps learning where the gate
+    # prefers another (0 = the paper's loss).
+    scale_loss_weight: float = 0.0
     # Seed of the parameters, patch order and dropout-free training noise.
     seed: int = 0
     # Single-scale run folders whose subnetworks initialise a multi-scale model, one per scale;
@@ -222,7 +226,7 @@ class InferenceConfig:
     # The neighbour filter (inference.filtering), after every other stage: a point's normal
     # moves towards the sign-aligned mean of its own and those of its filter_neighbours
     # nearest points that lie within filter_angle degrees of it, by the gate's weight of the
-    # model's largest scale at that point (the network's points only), wherever those
+    # model's scales after the first at that point (the network's points only), wherever those
     # neighbours are all in the query (a whole cloud; not a sparse query's points).
     # 0 = off (a new model's default; the shipped weights have 12; the fast preset sets 0).
     filter_neighbours: int = 0
@@ -313,6 +317,9 @@ def validate(config: Config) -> Config:
                           f"{t.checkpoint_every_minutes}")
     if t.learning_rate <= 0:
         raise ConfigError(f"train.learning_rate must be > 0, got {t.learning_rate}")
+    if not t.scale_loss_weight >= 0:
+        raise ConfigError(f"train.scale_loss_weight must be >= 0 (0 = off), got "
+                          f"{t.scale_loss_weight}")
     validate_inference(config.inference)
     if t.init_from and len(t.init_from) not in (1, len(m.scales)):
         raise ConfigError(

@@ -2,7 +2,9 @@
 
 Single scale:  L = L_normal + L_main.
 Multi scale:   L = sum_s v_s L_normal^s + (1/S) sum_s L_main^s, with v per patch.
-Both are `multitask_loss`: with S = 1 the gate weight is 1 and the two formulas agree.
+Both are `multitask_loss`: with S = 1 the gate weight is 1 and the two formulas agree. Its
+`scale_weight` lambda adds lambda (1/S) sum_s L_normal^s (off by default), so that a scale
+the gate rarely picks is still trained.
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ def plane_loss(logits: jnp.ndarray, labels: jnp.ndarray) -> jnp.ndarray:
 
 
 def multitask_loss(extras: dict[str, jnp.ndarray], batch: Any, *, normal_kind: str = "euclidean",
-                   plane_weight: float = 1.0) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
+                   plane_weight: float = 1.0, scale_weight: float = 0.0
+                   ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
     """The paper's multi-task loss over a batch.
 
     Args:
@@ -66,9 +69,12 @@ def multitask_loss(extras: dict[str, jnp.ndarray], batch: Any, *, normal_kind: s
       batch: a PatchBatch-like object with ``normals`` (B, 3) and ``plane_labels`` (B, S, K).
       normal_kind: see `normal_loss`.
       plane_weight: weight of L_main; 0 drops the term (the LPFC ablation).
+      scale_weight: weight of the scales' own normal losses, mean over scales, not weighted
+        by the gate (0: the paper's loss).
     Returns:
       (loss, stats): the scalar loss and a dict of named scalar terms: ``loss``,
-      ``normal`` (gate-weighted L_normal), ``plane`` (L_main, even when not weighted in),
+      ``normal`` (gate-weighted L_normal), ``per_scale`` (the scales' mean L_normal, even
+      when not weighted in), ``plane`` (L_main, even when not weighted in),
       ``selected_normal`` (L_normal of the arg-max scale), ``plane_accuracy``.
     """
     scale_normals = extras["scale_normals"]
@@ -87,11 +93,14 @@ def multitask_loss(extras: dict[str, jnp.ndarray], batch: Any, *, normal_kind: s
     l_plane = jnp.mean(plane_loss(logits, batch.plane_labels))  # mean over S = (1/S) sum_s
     selected = jnp.take_along_axis(per_scale, extras["selected_scale"][:, None], axis=1)
 
+    l_scales = jnp.mean(per_scale)
     loss = l_normal
     if plane_weight > 0:
         loss = loss + plane_weight * l_plane
+    if scale_weight > 0:
+        loss = loss + scale_weight * l_scales
     accuracy = jnp.mean(((logits > 0) == (batch.plane_labels > 0.5)).astype(jnp.float32))
-    stats = {"loss": loss, "normal": l_normal, "plane": l_plane,
+    stats = {"loss": loss, "normal": l_normal, "per_scale": l_scales, "plane": l_plane,
              "selected_normal": jnp.mean(selected), "plane_accuracy": accuracy}
     chex.assert_shape(loss, ())
     return loss, stats

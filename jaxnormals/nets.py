@@ -448,3 +448,44 @@ def stack_subnetworks(single_scale: Sequence[Variables], multi: Variables) -> Va
         chex.assert_trees_all_equal_shapes(tree["scales"], multi[collection]["scales"])
         out[collection] = tree
     return out
+
+
+def add_scales(variables: Variables, num_scales: int) -> Variables:
+    """A trained S-scale model's variables grown to `num_scales` scales (> S), for
+    fine-tuning a model with larger neighbourhoods added (``train.init_from`` one run with
+    fewer scales).
+
+    Each new subnetwork starts as a copy of the last one. The gate reads the new scales'
+    global features through zero weights of its first layer and gives each new scale the
+    last scale's logit: the old scales' logits are unchanged, so is the selected scale (the
+    first of equal logits) and its normal; the softmax weights of the last scale and its
+    copies are equal (their sum is larger than the last scale's weight was).
+
+    Args:
+      variables: ``{"params", "batch_stats"}`` of a model with S subnetworks.
+      num_scales: the new number of scales.
+    Returns:
+      Variables of the same widths with `num_scales` subnetworks.
+    """
+    old = jax.tree.leaves(variables["params"]["scales"])[0].shape[0]
+    if num_scales <= old:
+        raise ValueError(f"add_scales grows a {old}-scale model: num_scales={num_scales} "
+                         f"must be larger")
+    extra = num_scales - old
+
+    def grow_subnetworks(x):
+        return jnp.concatenate([x] + [x[-1:]] * extra, axis=0)
+
+    out = {collection: {**tree, "scales": jax.tree.map(grow_subnetworks, tree["scales"])}
+           for collection, tree in variables.items()}
+    gate = jax.tree.map(lambda x: x, out["params"]["gate"])  # a new tree, edited below
+    first = gate["SharedMLP_0"]["Dense_0"]["kernel"]  # (S * C, W): scale-major rows
+    channels = first.shape[0] // old
+    gate["SharedMLP_0"]["Dense_0"]["kernel"] = jnp.concatenate(
+        [first, jnp.zeros((extra * channels, first.shape[1]), first.dtype)], axis=0)
+    last = gate["Dense_0"]  # (W, S) kernel, (S,) bias
+    gate["Dense_0"] = {
+        "kernel": jnp.concatenate([last["kernel"]] + [last["kernel"][:, -1:]] * extra, axis=1),
+        "bias": jnp.concatenate([last["bias"]] + [last["bias"][-1:]] * extra)}
+    out["params"]["gate"] = gate
+    return out

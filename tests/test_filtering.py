@@ -82,13 +82,17 @@ def test_the_stage_is_the_rule_where_the_query_holds_every_neighbour(tiny_knn):
     np.testing.assert_array_equal(part.normals[~complete], plain.normals[asked[~complete]])
 
 
-def test_two_scales_move_each_point_by_the_gate_weight_of_the_large_scale():
+@pytest.mark.parametrize("neighbours", [(24, 48), (16, 32, 64)], ids=["two", "three"])
+def test_each_point_moves_by_the_gate_weight_of_the_larger_scales(neighbours):
+    scales = (0.03, 0.05, 0.07)[:len(neighbours)]
     config = validate(dataclasses.replace(Config(), model=tiny_model_config(
-        scales=(0.03, 0.05), neighbourhood="knn", neighbours=(24, 48))))
+        scales=scales, neighbourhood="knn", neighbours=neighbours)))
     model = inference.random_model(config, seed=1)
     pts = _noisy_plane(900)
     plain = predict_with(model, pts, None, *NO_TIERS)
-    weight = inference.run_network(model, pts).scale_weights[:, -1]
+    gate = inference.run_network(model, pts).scale_weights
+    weight = 1.0 - gate[:, 0]  # every scale after the smallest
+    np.testing.assert_allclose(filtering.filter_weight(gate), weight, atol=1e-6)
     assert 0.05 < weight.min() and weight.max() < 0.95  # an untrained gate: mixed weights
     around = filtering.neighbour_rows(cKDTree(pts), pts, np.arange(len(pts)), 8)
     expected = filtering.filter_normals(plain.normals, plain.normals[around], weight, 25.0)

@@ -85,6 +85,10 @@ def test_multiscale_formula_by_hand():
     loss0, stats0 = multitask_loss(extras, batch, plane_weight=0.0)
     np.testing.assert_allclose(loss0, stats0["normal"], rtol=1e-6)
     assert set(stats) >= {"loss", "normal", "plane", "selected_normal", "plane_accuracy"}
+    # The scales' own losses, not weighted by the gate, added with their weight.
+    np.testing.assert_allclose(stats["per_scale"], np.mean(ln), rtol=1e-5)
+    loss_s, _ = multitask_loss(extras, batch, scale_weight=0.5)
+    np.testing.assert_allclose(loss_s, expected + 0.5 * np.mean(ln), rtol=1e-5)
 
 
 def test_shape_errors_name_the_argument():

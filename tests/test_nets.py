@@ -85,6 +85,42 @@ def test_stacked_vmap_equals_separate_subnetworks(train):
                                    single_extras["point_logits"][:, 0], atol=1e-4)
 
 
+def test_added_scales_start_as_the_trained_model():
+    """A 2-scale model grown to 3 (nets.add_scales): the new subnetwork is the last one, the
+    gate gives it the last scale's logit without reading its features, so whatever the new
+    scale's patch the old scales' logits and the selected normal are the old model's."""
+    two_cfg = tiny_model_config(scales=(0.02, 0.04))
+    three_cfg = tiny_model_config(scales=(0.02, 0.04, 0.06))
+    two = nets.init(jax.random.key(5), two_cfg)
+    # Make the gate non-trivial so that both scales are selected somewhere.
+    two["params"]["gate"] = jax.tree.map(
+        lambda x: x + 0.3 * jax.random.normal(jax.random.key(6), x.shape), two["params"]["gate"])
+    rng = np.random.default_rng(7)
+    patches = plane_patches(rng, 32, 3, three_cfg.num_points)[0]
+    patches[:, 2] = rng.normal(size=patches[:, 2].shape).astype(np.float32)  # any patch
+    logits = np.asarray(nets.apply(two, jnp.asarray(patches[:, :2]), config=two_cfg)[1][
+        "scale_logits"])
+    bias = two["params"]["gate"]["Dense_0"]["bias"]  # the median patch now sits between
+    two["params"]["gate"]["Dense_0"]["bias"] = bias.at[1].add(
+        -np.median(logits[:, 1] - logits[:, 0]))
+    three = nets.add_scales(two, 3)
+    assert netsize.count_params(three["params"]) == netsize.expected_param_count(three_cfg)
+    normal2, extras2 = nets.apply(two, jnp.asarray(patches[:, :2]), config=two_cfg)
+    normal3, extras3 = nets.apply(three, jnp.asarray(patches), config=three_cfg)
+    w2, w3 = np.asarray(extras2["scale_weights"]), np.asarray(extras3["scale_weights"])
+    assert 0 < np.sum(np.argmax(w2, axis=1)) < 32  # both old scales are chosen somewhere
+    np.testing.assert_array_equal(extras3["selected_scale"], extras2["selected_scale"])
+    np.testing.assert_allclose(normal3, normal2, atol=1e-6)
+    l2, l3 = np.asarray(extras2["scale_logits"]), np.asarray(extras3["scale_logits"])
+    np.testing.assert_allclose(l3[:, :2], l2, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(l3[:, 2], l3[:, 1])
+    np.testing.assert_array_equal(w3[:, 2], w3[:, 1])
+    np.testing.assert_allclose(extras3["scale_normals"][:, 1], extras2["scale_normals"][:, 1],
+                               atol=1e-6)
+    with pytest.raises(ValueError, match="must be larger"):
+        nets.add_scales(three, 3)
+
+
 def test_bad_patch_shape_is_a_clear_error():
     config = tiny_model_config()
     variables = nets.init(jax.random.key(0), config)

@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 
 import train as train_cli
-from jaxnormals import checkpoints, training
+from jaxnormals import checkpoints, nets, training
 from jaxnormals import config as config_lib
 from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.inference import Model, export_model, load_model
@@ -138,12 +138,22 @@ def test_multiscale_from_single_scale_runs(builtin_data, single_scale_runs, tmp_
     chex.assert_trees_all_equal(
         training._init_from_runs(radii, radii.train.init_from, fresh.variables),
         model.variables)
-    # ... but another number of scales, or a different parameter tree, does.
+    # ... and more scales grow it (nets.add_scales: new subnetworks copy the last one) ...
     three = tiny_config(builtin_data, **{"model.scales": "0.02,0.03,0.05",
                                          "train.init_from": str(tmp_path / "multi")})
     fresh3 = training.create_train_state(three, jax.random.key(0))
-    with pytest.raises(ConfigError, match="only when it has 3 scales"):
-        training._init_from_runs(three, three.train.init_from, fresh3.variables)
+    chex.assert_trees_all_equal(
+        training._init_from_runs(three, three.train.init_from, fresh3.variables),
+        nets.add_scales(model.variables, 3))
+    summary = training.train_and_evaluate(
+        dataclasses.replace(three, train=dataclasses.replace(three.train, max_steps=2)),
+        tmp_path / "three", progress=False)
+    assert summary["steps"] == 2 and np.isfinite(summary["val_rmse"])
+    # ... but fewer scales, or a different parameter tree, does not.
+    two = tiny_config(builtin_data, **{"model.scales": "0.03,0.05",
+                                       "train.init_from": str(tmp_path / "three")})
+    with pytest.raises(ConfigError, match="only when it has 2 scales"):
+        training._init_from_runs(two, two.train.init_from, fresh.variables)
     wider = tiny_config(builtin_data, **{"model.scales": "0.03,0.05", "model.head_widths": "8",
                                          "train.init_from": str(tmp_path / "multi")})
     with pytest.raises(ConfigError, match="equal this config's"):
@@ -353,6 +363,8 @@ def test_empty_list_file_is_a_clear_error(builtin_data, tmp_path):
 def test_checkpoint_interval_is_validated(builtin_data):
     with pytest.raises(ConfigError, match="checkpoint_every_minutes must be >= 0"):
         training.validate(tiny_config(builtin_data, **{"train.checkpoint_every_minutes": -1}))
+    with pytest.raises(ConfigError, match="scale_loss_weight must be >= 0"):
+        training.validate(tiny_config(builtin_data, **{"train.scale_loss_weight": -0.5}))
 
 
 # --- runs stopped in this process: Ctrl-C, SIGTERM, a crash ---------------------------------

@@ -307,7 +307,8 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         normals = pred.normals
         if filtering.runs_on(settings.filter_neighbours, sampler.neighbourhood, len(points)):
             normals, _ = filtering.filter_query(
-                sampler.tree, sampler.points, query, normals, pred.scale_weights[:, -1],
+                sampler.tree, sampler.points, query, normals,
+                filtering.filter_weight(pred.scale_weights),
                 settings.filter_neighbours, settings.filter_angle)
         return MethodOutput(normals=normals, selected_scale=pred.selected_scale,
                             point_logits=pred.point_logits, plane_labels=pred.plane_labels)

@@ -3,8 +3,9 @@
 Under noise the network's normals at neighbouring points err independently in part, so their
 mean is closer to the surface's; across a crease the neighbours' normals differ by more than
 the threshold and are left out of the mean, so edges keep their sides. At a point p with own
-normal n_p, its `k` nearest cloud points q and the gate's weight w_p of the model's largest
-scale (near 0 on clean surfaces, where the small scale wins; near 1 under noise):
+normal n_p, its `k` nearest cloud points q and the gate's weight w_p of the model's larger
+scales (`filter_weight`: near 0 on clean surfaces, where the small scale wins; near 1 under
+noise):
 
     mean_p = unit(n_p + sum of the n_q, sign-aligned with n_p, within `max_angle` of it)
     filtered_p = unit(w_p * mean_p + (1 - w_p) * n_p)
@@ -29,6 +30,14 @@ def runs_on(k: int, neighbourhood: str, num_points: int) -> bool:
     `neighbourhood` patches ("knn", "radius", "bbox"): it needs the gate's weights of knn
     patches and a cloud of more than k points."""
     return k > 0 and neighbourhood == "knn" and num_points > k
+
+
+def filter_weight(scale_weights: np.ndarray) -> np.ndarray:
+    """(M,) how far the filter moves each network normal: the gate's summed weight of the
+    scales after the first (the smallest neighbourhood) from its (M, S) softmax weights; 1
+    for a one-scale model."""
+    w = np.asarray(scale_weights, dtype=np.float32)
+    return w[:, 1:].sum(axis=1) if w.shape[1] > 1 else np.ones(len(w), np.float32)
 
 
 def neighbour_rows(tree: cKDTree, points: np.ndarray, centres: np.ndarray, k: int
@@ -60,7 +69,7 @@ def filter_normals(own: np.ndarray, around: np.ndarray, weight: np.ndarray,
     Args:
       own: (M, 3) float unit normals at the points.
       around: (M, k, 3) float unit normals at each point's k nearest points.
-      weight: (M,) float in [0, 1], the gate's weight of the largest scale (0: unchanged).
+      weight: (M,) float in [0, 1], `filter_weight` of the gate's weights (0: unchanged).
       max_angle: degrees in (0, 90); neighbours farther from `own` are left out.
     Returns:
       (M, 3) float32 unit normals; `own`'s rows where the weight is 0.
@@ -90,7 +99,7 @@ def filter_query(tree: cKDTree, points: np.ndarray, query: np.ndarray, normals: 
       points: (N, 3) the cloud, N > k.
       query: (M,) int cloud indices the normals are at.
       normals: (M, 3) float unit normals at the query points.
-      weight: (M,) float in [0, 1], the gate's weight of the largest scale (0: unchanged).
+      weight: (M,) float in [0, 1], `filter_weight` of the gate's weights (0: unchanged).
       k: neighbours, >= 1.
       max_angle: degrees in (0, 90).
       piece: query points filtered at once (bounded memory: (piece, k, 3) floats).

@@ -127,7 +127,7 @@ class _Run:
     sampler: PatchSampler | None = None
     settings: InferenceConfig = InferenceConfig()
     options: PredictOptions = PredictOptions()
-    # (query.size,) the gate's weight of the largest scale where the network ran, else 0
+    # (query.size,) filtering.filter_weight where the network ran, else 0
     # (the neighbour filter's blend; `network` fills it).
     large_weight: np.ndarray | None = None
 
@@ -151,7 +151,7 @@ class _Run:
                 block_start=start // BLOCK, sampler=self.sampler,
                 dtype=self.settings.dtype)
             mine[part - first] = pred.normals
-            weight[part - first] = pred.scale_weights[:, -1]
+            weight[part - first] = filtering.filter_weight(pred.scale_weights)
         if self.split:
             mine, weight = distributed.gather_rows(mine), distributed.gather_rows(weight)
             self.bar.update(positions.size)
@@ -435,7 +435,7 @@ def _filter_line(complete: np.ndarray, large_weight: np.ndarray,
                 f"sparse query keeps the network's normals)")
     moved = float(np.mean(complete & (large_weight > 0)))
     return (f"filter: {_percent(moved)} (towards the mean of the {k} nearest normals within "
-            f"{settings.filter_angle:g} degrees, by the gate's weight of the large scale; "
+            f"{settings.filter_angle:g} degrees, by the gate's weight of the larger scales; "
             f"where the {k} nearest points are all in the query)")
 
 

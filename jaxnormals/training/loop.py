@@ -102,6 +102,12 @@ def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) 
     if len(runs) == 1 and len(scales) > 1:
         run_config = checkpoints.read_run_config(runs[0])
         rm = run_config.model
+        if 1 < rm.num_scales < len(scales) and _same_but_head(
+                dataclasses.replace(config.model, scales=rm.scales,
+                                    neighbours=_first(config.model.neighbours, rm.num_scales)),
+                rm):
+            # Larger neighbourhoods added to a trained multi-scale model: see nets.add_scales.
+            return _graft(nets.add_scales(_restore_own_tree(runs[0], rm), len(scales)), fresh)
         if rm.num_scales != len(scales) or not _same_but_head(rm, config.model):
             raise ConfigError(f"--init-from {runs[0]}: one run initialises a {len(scales)}-scale "
                               f"model only when it has {len(scales)} scales (it has "
@@ -125,6 +131,11 @@ def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) 
                         for name, tree in fresh.items() if "scales" in tree}
         singles.append(_graft(_restore_own_tree(run, rm), fresh_single))
     return nets.stack_subnetworks(singles, fresh)
+
+
+def _first(counts, n):
+    """The first `n` of a model's neighbour counts (None stays None)."""
+    return None if counts is None else tuple(counts)[:n]
 
 
 def _same_but_head(run_model, model) -> bool:

@@ -93,7 +93,8 @@ def train_step_fn(config: Config, *, total_steps: int = 1):
             _, extras = nets.apply({"params": params, "batch_stats": state.batch_stats},
                                    batch.patches, config=config.model, train=True)
             loss, stats = multitask_loss(extras, batch, normal_kind=t.normal_loss,
-                                         plane_weight=t.plane_loss_weight)
+                                         plane_weight=t.plane_loss_weight,
+                                         scale_weight=t.scale_loss_weight)
             return loss, (stats, extras["batch_stats"])
 
         (loss, (stats, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
