@@ -44,6 +44,7 @@ from jaxnormals.inference import filtering, resolve_model, run_network  # noqa: 
 from jaxnormals.io import read_pcpnet_cloud, read_shape_list  # noqa: E402
 
 NOISE_TAGS = {"1.00e-02": "low", "5.00e-02": "med", "1.00e-01": "high"}
+CATEGORIES = ("clean", "low", "med", "high", "gradient", "stripes")
 # The point-count tags of the project's datasets, longest first: a stem such as
 # "abc8_0000000725k" ends in "25k", not "5k".
 SIZE_TAGS = ("300k", "100k", "50k", "25k", "10k", "5k", "3k")
@@ -56,9 +57,16 @@ def aligned(reference: np.ndarray, normals: np.ndarray) -> np.ndarray:
 
 
 def groups_of(name: str) -> tuple[str, str]:
-    """(point-count tag such as "100k" or "300k", noise level) of a PCPNet-style name."""
+    """(point-count tag such as "100k" or "300k", PCPNet category) of a PCPNet-style name:
+    the category is the noise level ("clean", "low", "med", "high") or the variable density
+    of PCPNet's lists ("gradient" for ``_ddist_minmax``, "stripes" for
+    ``_ddist_minmax_layers``)."""
     stem = re.split(r"_noise|_ddist", name)[0]
     size = next((tag for tag in SIZE_TAGS if stem.endswith(tag)), "?")
+    if "_ddist_minmax_layers" in name:
+        return size, "stripes"
+    if "_ddist_minmax" in name:
+        return size, "gradient"
     noise = next((level for tag, level in NOISE_TAGS.items() if tag in name), "clean")
     return size, noise
 
@@ -136,7 +144,7 @@ def main() -> None:
             per_cloud.setdefault(variant, {})[name] = metrics.rmse_deg(normals, true)
         print(f"{i + 1}/{len(names)} {name} {time.time() - start:.0f} s", file=sys.stderr)
     sizes = [tag for tag in SIZE_TAGS if any(groups_of(n)[0] == tag for n in names)]
-    noises = [level for level in ("clean", "low", "med", "high")
+    noises = [level for level in CATEGORIES
               if any(groups_of(n)[1] == level for n in names)]
     columns = ["all"] + sizes + noises
     table = {}

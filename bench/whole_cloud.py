@@ -45,7 +45,8 @@ def parse_variant(text: str) -> tuple[str, PredictOptions]:
 
 
 def summarise(rows: list[dict], names: list[str], key: str) -> dict[str, float]:
-    """The mean of ``row[key]`` over clouds: all, per point count, per noise level."""
+    """The mean of ``row[key]`` over clouds: all, per point count, per category (noise
+    level, or PCPNet's gradient and stripes densities)."""
     groups = {"all": list(range(len(names)))}
     for i, name in enumerate(names):
         for tag in groups_of(name):

@@ -35,11 +35,13 @@ def test_a_variant_without_a_name_is_refused():
         whole_cloud.parse_variant("exact")
 
 
-def test_the_table_is_cut_by_point_count_and_noise():
-    names = ["skull100k", "skull100k_noise_white_1.00e-01", "spot25k_noise_white_1.00e-01"]
-    rows = [{"rmse": 2.0}, {"rmse": 10.0}, {"rmse": 30.0}]
+def test_the_table_is_cut_by_point_count_and_category():
+    names = ["skull100k", "skull100k_noise_white_1.00e-01", "spot25k_noise_white_1.00e-01",
+             "abc8_00000007100k_ddist_minmax", "abc8_00000007100k_ddist_minmax_layers"]
+    rows = [{"rmse": 2.0}, {"rmse": 10.0}, {"rmse": 30.0}, {"rmse": 4.0}, {"rmse": 6.0}]
     table = whole_cloud.summarise(rows, names, "rmse")
-    assert table == {"all": 14.0, "100k": 6.0, "clean": 2.0, "high": 20.0, "25k": 30.0}
+    assert table == {"all": 10.4, "100k": 5.5, "clean": 2.0, "high": 20.0, "25k": 30.0,
+                     "gradient": 4.0, "stripes": 6.0}
 
 
 @pytest.mark.parametrize("flags, kind", [
