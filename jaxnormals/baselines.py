@@ -44,10 +44,11 @@ def jet_coefficient_count(order: int) -> int:
     return (order + 1) * (order + 2) // 2
 
 
-def _prepare(points, query_indices, k: int, tree, source):
-    """Validate inputs; return (points float64 (N,3), query indices int64 (M,), tree)."""
+def _prepare(points, query_indices, k: int, tree, source, checked: bool = False):
+    """Validate inputs; return (points float64 (N,3), query indices int64 (M,), tree).
+    With `checked`, `points` are already those `check_cloud` returned (not checked again)."""
     where = None if source is None else os.fspath(source)
-    pts, _ = check_cloud(points, name=where, extent=False)
+    pts = points if checked else check_cloud(points, name=where, extent=False)[0]
     n = pts.shape[0]
     if isinstance(k, bool) or not isinstance(k, int | np.integer):
         raise InputError(f"k must be an integer, got {k!r}", path=where)
@@ -141,7 +142,8 @@ def pca_normals(points, query_indices=None, *, k: int, tree: cKDTree | None = No
 def pca_with_variation(points, query_indices=None, *, k: int, tree: cKDTree | None = None,
                        workers: int = 1, chunk: int = _DEFAULT_CHUNK,
                        source: str | os.PathLike | None = None,
-                       rank: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                       rank: np.ndarray | None = None, checked: bool = False
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """PCA normals and the surface variation of each kNN neighbourhood (Pauly et al. 2002).
 
     The variation ``l0 / (l0 + l1 + l2)`` of the covariance's ascending eigenvalues is 0 on a
@@ -152,10 +154,12 @@ def pca_with_variation(points, query_indices=None, *, k: int, tree: cKDTree | No
       points, query_indices, k, tree, workers, chunk, source: as `pca_normals`.
       rank: `sampling.leaf_rank(tree)`, for callers that query a large cloud piece by piece
         (else each call computes it, a pass over all N points).
+      checked: `points` are those `checks.check_cloud` returned, not checked again (for
+        callers that query a large cloud piece by piece).
     Returns:
       (M, 3) float32 unit normals (unoriented) and (M,) float32 variations in [0, 1/3].
     """
-    pts, q, tree = _prepare(points, query_indices, k, tree, source)
+    pts, q, tree = _prepare(points, query_indices, k, tree, source, checked)
     normals = np.empty((q.shape[0], 3), dtype=np.float32)
     variation = np.empty(q.shape[0], dtype=np.float32)
     for rows, nb, _ in _neighbourhoods(pts, q, k, tree, workers, chunk, rank=rank):

@@ -23,6 +23,24 @@ def _plane_with_a_bump(n=6000, seed=0):
     return np.column_stack([xy, z + 1e-4 * rng.standard_normal(n)])
 
 
+def test_checked_points_are_not_checked_again_and_give_the_same_normals(monkeypatch):
+    """The tiers query a large cloud piece by piece: `checked` skips re-checking all N
+    points on every piece."""
+    pts = _plane_with_a_bump(2000)
+    query = np.arange(0, len(pts), 7)
+    expected = baselines.pca_with_variation(pts, query, k=16)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("check_cloud ran")
+
+    monkeypatch.setattr(baselines, "check_cloud", refuse)
+    got = baselines.pca_with_variation(pts, query, k=16, checked=True)
+    np.testing.assert_array_equal(got[0], expected[0])
+    np.testing.assert_array_equal(got[1], expected[1])
+    with pytest.raises(AssertionError, match="check_cloud ran"):
+        baselines.pca_with_variation(pts, query, k=16)
+
+
 def test_the_fast_path_is_the_network_where_it_runs_and_pca_where_flat(tiny_knn):
     pts = _plane_with_a_bump()
     query = np.arange(0, len(pts), 3)

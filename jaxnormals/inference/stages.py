@@ -189,7 +189,7 @@ def flat_pca_stage(run: _Run, left: np.ndarray, *, k: int, threshold: float,
         probe = query[left[np.linspace(0, left.size - 1, TIER_PROBE).astype(np.int64)]]
         _, variation = baselines.pca_with_variation(points, probe, k=k, tree=run.tree,
                                                     workers=-1, source=run.name,
-                                                    rank=run.rank)
+                                                    rank=run.rank, checked=True)
         if np.mean(variation < threshold) < TIER_MIN_SHARE:
             return StageResult.nothing(f"{name}: 0% (a probe of {TIER_PROBE} points found "
                                        f"too few flat: skipped)")
@@ -201,7 +201,7 @@ def flat_pca_stage(run: _Run, left: np.ndarray, *, k: int, threshold: float,
         piece = slice(start, start + TIER_PIECE)
         normals[piece], variation = baselines.pca_with_variation(
             points, candidates[piece], k=k, tree=run.tree, workers=-1,
-            source=run.name, rank=run.rank)
+            source=run.name, rank=run.rank, checked=True)
         flat[piece] = variation < threshold
         if not run.split:
             run.bar.update(int(flat[piece].sum()))
