@@ -185,7 +185,8 @@ class TrainConfig:
     # Seed of the parameters, patch order and dropout-free training noise.
     seed: int = 0
     # Single-scale run folders whose subnetworks initialise a multi-scale model, one per scale;
-    # or one run at all of model.scales (fine-tuning it, e.g. jaxnormals/weights/default).
+    # or one run at all of model.scales (fine-tuning it, e.g. jaxnormals/weights/default), or
+    # one multi-scale run at the first of them (the others grown from its last subnetwork).
     init_from: tuple[str, ...] = ()
     # Write a checkpoint every this many epochs (the best one is kept too).
     checkpoint_every_epochs: int = 1

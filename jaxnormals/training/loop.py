@@ -91,10 +91,12 @@ def validation_rmse(model: Model, clouds, *, points_per_cloud: int, seed: int = 
 def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) -> dict[str, Any]:
     """Initial variables from earlier runs: one single-scale run per scale (stacked into the
     multi-scale model, the gate fresh), or one run with as many scales (fine-tuning, e.g.
-    from the shipped weights: every variable restored). The scales of that one run may
-    differ from config's: patches are in radius units, so subnetwork s trained at radius
-    r_s starts fine-tuning at config's r_s; likewise its K and neighbourhood rule may differ
-    (the parameter tree does not depend on config.PATCH_FIELDS). So may its normal head
+    from the shipped weights: every variable restored), or one multi-scale run with fewer
+    (its scales come first; `nets.add_scales` grows the others from its last one). The
+    scales of that one run may differ from config's: patches are in radius units, so
+    subnetwork s trained at radius r_s starts fine-tuning at config's r_s; likewise its K
+    and neighbourhood rule may differ (the parameter tree does not depend on
+    config.PATCH_FIELDS). So may its normal head
     (config.HEAD_FIELDS): the variables both trees hold are restored, the others keep their
     `fresh` values (a weighted fit's residual starts at zero, so the model starts at the
     fit of the restored classifier)."""
@@ -102,15 +104,18 @@ def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) 
     if len(runs) == 1 and len(scales) > 1:
         run_config = checkpoints.read_run_config(runs[0])
         rm = run_config.model
-        if 1 < rm.num_scales < len(scales) and _same_but_head(
-                dataclasses.replace(config.model, scales=rm.scales,
-                                    neighbours=_first(config.model.neighbours, rm.num_scales)),
-                rm):
-            # Larger neighbourhoods added to a trained multi-scale model: see nets.add_scales.
-            return _graft(nets.add_scales(_restore_own_tree(runs[0], rm), len(scales)), fresh)
+        if 1 < rm.num_scales < len(scales):
+            # Scales added to a trained multi-scale model (nets.add_scales): its first
+            # scales must be this config's network.
+            first = dataclasses.replace(config.model, scales=rm.scales, neighbours=_first(
+                config.model.neighbours, rm.num_scales))
+            if _same_but_head(rm, first):
+                return _graft(nets.add_scales(_restore_own_tree(runs[0], rm), len(scales)),
+                              fresh)
         if rm.num_scales != len(scales) or not _same_but_head(rm, config.model):
+            fewer = " (or 2 or more, which grow it)" if len(scales) > 2 else ""
             raise ConfigError(f"--init-from {runs[0]}: one run initialises a {len(scales)}-scale "
-                              f"model only when it has {len(scales)} scales (it has "
+                              f"model only when it has {len(scales)} scales{fewer} (it has "
                               f"{rm.scales}) and its widths and options equal this config's; "
                               f"compare {runs[0]}/config.json, or give one single-scale run "
                               f"per scale")
