@@ -473,19 +473,21 @@ def add_scales(variables: Variables, num_scales: int) -> Variables:
                          f"must be larger")
     extra = num_scales - old
 
-    def grow_subnetworks(x):
-        return jnp.concatenate([x] + [x[-1:]] * extra, axis=0)
+    def with_copies_of_last(x, axis):
+        return jnp.concatenate([x] + [jax.lax.slice_in_dim(x, -1, None, axis=axis)] * extra,
+                               axis=axis)
 
-    out = {collection: {**tree, "scales": jax.tree.map(grow_subnetworks, tree["scales"])}
+    out = {collection: {**tree, "scales": jax.tree.map(lambda x: with_copies_of_last(x, 0),
+                                                       tree["scales"])}
            for collection, tree in variables.items()}
-    gate = jax.tree.map(lambda x: x, out["params"]["gate"])  # a new tree, edited below
-    first = gate["SharedMLP_0"]["Dense_0"]["kernel"]  # (S * C, W): scale-major rows
-    channels = first.shape[0] // old
-    gate["SharedMLP_0"]["Dense_0"]["kernel"] = jnp.concatenate(
-        [first, jnp.zeros((extra * channels, first.shape[1]), first.dtype)], axis=0)
-    last = gate["Dense_0"]  # (W, S) kernel, (S,) bias
-    gate["Dense_0"] = {
-        "kernel": jnp.concatenate([last["kernel"]] + [last["kernel"][:, -1:]] * extra, axis=1),
-        "bias": jnp.concatenate([last["bias"]] + [last["bias"][-1:]] * extra)}
-    out["params"]["gate"] = gate
+    gate = out["params"]["gate"]
+    mlp = gate["SharedMLP_0"]
+    first = mlp["Dense_0"]["kernel"]  # (S * C, W): scale-major rows, zeros for the new scales
+    zeros = jnp.zeros((extra * first.shape[0] // old, first.shape[1]), first.dtype)
+    out["params"]["gate"] = {
+        **gate,
+        "SharedMLP_0": {**mlp, "Dense_0": {**mlp["Dense_0"],
+                                           "kernel": jnp.concatenate([first, zeros])}},
+        # The logits' layer, (W, S) kernel and (S,) bias: the last scale's column copied.
+        "Dense_0": {name: with_copies_of_last(x, -1) for name, x in gate["Dense_0"].items()}}
     return out

@@ -104,14 +104,10 @@ def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) 
     if len(runs) == 1 and len(scales) > 1:
         run_config = checkpoints.read_run_config(runs[0])
         rm = run_config.model
-        if 1 < rm.num_scales < len(scales):
-            # Scales added to a trained multi-scale model (nets.add_scales): its first
-            # scales must be this config's network.
-            first = dataclasses.replace(config.model, scales=rm.scales, neighbours=_first(
-                config.model.neighbours, rm.num_scales))
-            if _same_but_head(rm, first):
-                return _graft(nets.add_scales(_restore_own_tree(runs[0], rm), len(scales)),
-                              fresh)
+        if 1 < rm.num_scales < len(scales) and _same_but_head(rm, config.model):
+            # Scales added to a trained multi-scale model (nets.add_scales); same_network
+            # leaves the scales and neighbour counts out (config.PATCH_FIELDS).
+            return _graft(nets.add_scales(_restore_own_tree(runs[0], rm), len(scales)), fresh)
         if rm.num_scales != len(scales) or not _same_but_head(rm, config.model):
             fewer = " (or 2 or more, which grow it)" if len(scales) > 2 else ""
             raise ConfigError(f"--init-from {runs[0]}: one run initialises a {len(scales)}-scale "
@@ -136,11 +132,6 @@ def _init_from_runs(config: Config, runs: Sequence[str], fresh: dict[str, Any]) 
                         for name, tree in fresh.items() if "scales" in tree}
         singles.append(_graft(_restore_own_tree(run, rm), fresh_single))
     return nets.stack_subnetworks(singles, fresh)
-
-
-def _first(counts, n):
-    """The first `n` of a model's neighbour counts (None stays None)."""
-    return None if counts is None else tuple(counts)[:n]
 
 
 def _same_but_head(run_model, model) -> bool:
