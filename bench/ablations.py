@@ -12,6 +12,8 @@ Variants (``--variants``, default all), each the base config (``--config``, ``--
 - ``no-plane``: the plane constraint off (no classifier: ``model.plane_classifier=false``).
 - ``scale-R``, one per scale: the single-scale model at radius R (its neighbour count and
   LPFC threshold kept), against the gate.
+- ``bbox`` (a knn base only): the paper's patches instead of knn ones, balls of radius R
+  times the bounding-box diagonal at each scale R (``model.neighbourhood=bbox``).
 - ``fit``: ``model.normal_head=weighted_fit`` (the classifier's weighted plane).
 - ``fit-residual``: the same plus ``model.fit_residual=true``.
 - ``fit-no-plane``: ``fit`` with ``train.plane_loss_weight=0`` (the fit's weights learned
@@ -43,14 +45,16 @@ from jaxnormals.errors import ConfigError
 HERE = Path(__file__).resolve().parent
 
 FIXED_VARIANTS = ("base", "no-plane", "fit", "fit-residual", "fit-no-plane")
+FILTERED = " + filter"  # the suffix of a variant's row scored with the neighbour filter
 
 
 def variant_names(config: cfg.Config) -> list[str]:
-    """Every variant of `config`: the fixed ones and one single-scale model per scale (with
-    two or more scales)."""
+    """Every variant of `config`: the fixed ones, one single-scale model per scale (with
+    two or more scales), and ``bbox`` for a knn config."""
     scales = config.model.scales
     singles = [f"scale-{s:g}" for s in scales] if len(scales) > 1 else []
-    return [FIXED_VARIANTS[0], FIXED_VARIANTS[1], *singles, *FIXED_VARIANTS[2:]]
+    balls = ["bbox"] if config.model.neighbourhood == "knn" else []
+    return [FIXED_VARIANTS[0], FIXED_VARIANTS[1], *singles, *balls, *FIXED_VARIANTS[2:]]
 
 
 def variant_config(config: cfg.Config, name: str) -> cfg.Config:
@@ -75,6 +79,12 @@ def variant_config(config: cfg.Config, name: str) -> cfg.Config:
         model = dataclasses.replace(m, scales=(m.scales[index],), neighbours=neighbours)
         return dataclasses.replace(config, model=model,
                                    data=dataclasses.replace(d, thetas=thetas))
+    if name == "bbox":
+        if m.neighbourhood != "knn":
+            raise ConfigError(f"variant bbox: the base config's patches must be knn ones, "
+                              f"not {m.neighbourhood!r}")
+        model = dataclasses.replace(m, neighbourhood="bbox", neighbours=())
+        return dataclasses.replace(config, model=model)
     fit = dataclasses.replace(m, normal_head="weighted_fit", plane_classifier=True)
     if name == "fit":
         return dataclasses.replace(config, model=fit)
@@ -86,33 +96,57 @@ def variant_config(config: cfg.Config, name: str) -> cfg.Config:
     raise ConfigError(f"unknown variant {name!r}; known: {variant_names(config)}")
 
 
-def score(workdir: Path, data_dir: Path, list_file: str, *, points: int) -> dict[str, float]:
+def score(workdir: Path, data_dir: Path, list_file: str, *, points: int, filter_k: int = 0,
+          filter_angle: float = 25.0) -> tuple[dict[str, float], dict[str, float] | None]:
     """Per-cloud angle RMSE (degrees) of a run's best checkpoint at the first `points`
-    ``.pidx`` points (0: all) of each cloud of `list_file`."""
+    ``.pidx`` points (0: all) of each cloud of `list_file`; and with `filter_k` > 0 (a knn
+    model) the same after the neighbour filter of `filter_k` neighbours at `filter_angle`
+    degrees (else None)."""
+    from scipy.spatial import cKDTree
+
     from jaxnormals.datasets import pcpnet
-    from jaxnormals.inference import load_model, run_network
+    from jaxnormals.inference import filtering, load_model, run_network
     from jaxnormals.metrics import rmse_deg
 
     model = load_model(workdir)
-    values = {}
+    filtered = filter_k > 0 and model.config.model.neighbourhood == "knn"
+    values, values_filtered = {}, {}
     for cloud in pcpnet.load_split(data_dir, list_file):
         query = cloud.pidx if cloud.pidx is not None else np.arange(len(cloud.points))
         query = query[:points] if points > 0 else query
-        pred = run_network(model, cloud.points, query, name=cloud.name)
-        values[cloud.name] = rmse_deg(pred.normals, cloud.normals[query])
-    return values
+        if not filtered:
+            pred = run_network(model, cloud.points, query, name=cloud.name)
+            values[cloud.name] = rmse_deg(pred.normals, cloud.normals[query])
+            continue
+        # A knn patch depends on (seed, its centre) alone: the network's normals at `query`
+        # are the same in the widened query.
+        tree = cKDTree(cloud.points)
+        around = filtering.neighbour_rows(tree, cloud.points, query, filter_k)
+        wide = np.union1d(query, around.ravel())
+        pred = run_network(model, cloud.points, wide, name=cloud.name)
+        at = np.searchsorted(wide, query)
+        values[cloud.name] = rmse_deg(pred.normals[at], cloud.normals[query])
+        normals, complete = filtering.filter_query(
+            tree, cloud.points, wide, pred.normals,
+            filtering.filter_weight(pred.scale_weights), filter_k, filter_angle)
+        assert complete[at].all()  # every scored point has its neighbours in `wide`
+        values_filtered[cloud.name] = rmse_deg(normals[at], cloud.normals[query])
+    return values, values_filtered if filtered else None
 
 
 def run_one(config: cfg.Config, workdir: Path, data_dir: Path, list_file: str, *,
-            points: int, rescore: bool) -> dict:
-    """Trains (or resumes, or skips) one run and scores it; the record is saved beside it."""
+            points: int, rescore: bool, filter_k: int = 0, filter_angle: float = 25.0) -> dict:
+    """Trains (or resumes, or skips) one run and scores it; the record is saved beside it
+    (a finished run asked for a filter score it lacks is scored again)."""
     from jaxnormals import checkpoints
     from jaxnormals.training import train_and_evaluate
 
     record_path = workdir / "ablation.json"
-    if record_path.is_file() and not rescore:
-        return json.loads(record_path.read_text())
     record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    wants_filter = filter_k > 0 and config.model.neighbourhood == "knn"
+    if "mean" in record and not rescore and (not wants_filter or record.get("filter") == [
+            filter_k, filter_angle]):
+        return record
     if "train_wall_s" not in record:
         resume = bool(checkpoints.complete_steps(checkpoints.RunPaths(workdir).last))
         start = time.perf_counter()
@@ -120,10 +154,14 @@ def run_one(config: cfg.Config, workdir: Path, data_dir: Path, list_file: str, *
         record = {"train_wall_s": round(time.perf_counter() - start, 1),
                   "steps": summary["steps"], "best_loop_val_rmse": summary["best_val_rmse"]}
     start = time.perf_counter()
-    per_cloud = score(workdir, data_dir, list_file, points=points)
+    per_cloud, per_cloud_filtered = score(workdir, data_dir, list_file, points=points,
+                                          filter_k=filter_k, filter_angle=filter_angle)
     record.update(per_cloud=per_cloud, mean=float(np.mean(list(per_cloud.values()))),
                   score_wall_s=round(time.perf_counter() - start, 1), list=list_file,
                   points=points)
+    if per_cloud_filtered is not None:
+        record.update(filter=[filter_k, filter_angle], per_cloud_filtered=per_cloud_filtered,
+                      mean_filtered=float(np.mean(list(per_cloud_filtered.values()))))
     record_path.write_text(json.dumps(record, indent=1) + "\n")
     return record
 
@@ -179,6 +217,11 @@ def main(argv=None) -> None:
                    help=".pidx points per validation cloud to score (0: all)")
     p.add_argument("--out", type=Path, required=True, help="folder of the runs and the table")
     p.add_argument("--rescore", action="store_true", help="score finished runs again")
+    p.add_argument("--filter", type=int, default=0, metavar="K",
+                   help="also score knn runs with the neighbour filter of K neighbours "
+                   "(the shipped model's 12; 0: off)")
+    p.add_argument("--filter-angle", type=float, default=25.0,
+                   help="the filter's angle in degrees (the shipped model's 25)")
     p.add_argument("--tiny", action="store_true", help="configs/tiny.py on a 2,000-point "
                    "built-in dataset: proves the script in minutes (not a measurement)")
     args = p.parse_args(argv)
@@ -199,6 +242,9 @@ def main(argv=None) -> None:
     if list_file == config.data.test_list or list_file.startswith("testset"):
         raise ConfigError(f"--testset {list_file}: ablations are chosen on validation; a "
                           f"test list is looked at once, at the end, by evaluate.py")
+    if args.filter < 0 or not 0 < args.filter_angle < 90:
+        raise ConfigError(f"--filter {args.filter} --filter-angle {args.filter_angle}: give "
+                          f"K >= 0 neighbours and an angle in (0, 90) degrees")
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     if len(seeds) < 2 or len(set(seeds)) != len(seeds):
         raise ConfigError(f"--seeds {args.seeds}: give at least two distinct seeds")
@@ -213,16 +259,24 @@ def main(argv=None) -> None:
             run = dataclasses.replace(vc, name=f"ablation-{name}",
                                       train=dataclasses.replace(vc.train, seed=seed))
             record = run_one(run, args.out / name / f"seed-{seed}", data_dir, list_file,
-                             points=args.points, rescore=args.rescore)
+                             points=args.points, rescore=args.rescore, filter_k=args.filter,
+                             filter_angle=args.filter_angle)
             results.setdefault(name, {})[seed] = record
+            if "mean_filtered" in record:
+                results.setdefault(name + FILTERED, {})[seed] = {
+                    "mean": record["mean_filtered"], "train_wall_s": record.get("train_wall_s")}
             print(json.dumps({"variant": name, "seed": seed, "mean": round(record["mean"], 3),
+                              "mean_filtered": record.get("mean_filtered"),
                               "train_wall_s": record.get("train_wall_s")}), flush=True)
     markdown, summary = table(results)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "ablations.md").write_text(
         f"Validation ({list_file}, {args.points or 'all'} points per cloud), mean over "
         f"clouds of the angle RMSE in degrees; base config {args.config} with "
-        f"{overrides + args.set}.\n\n" + markdown)
+        f"{overrides + args.set}"
+        + (f"; rows '{FILTERED.strip()}': the same runs with the neighbour filter of "
+           f"{args.filter} neighbours at {args.filter_angle:g} degrees" if args.filter else "")
+        + ".\n\n" + markdown)
     (args.out / "ablations.json").write_text(json.dumps(
         {"config": args.config, "overrides": overrides + args.set, "list": list_file,
          "points": args.points, "variants": summary}, indent=1) + "\n")

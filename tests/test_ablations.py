@@ -36,7 +36,7 @@ def _changed(a, b) -> dict:
 
 def test_each_variant_changes_only_its_field(base):
     assert ablations.variant_names(base) == ["base", "no-plane", "scale-0.03", "scale-0.04",
-                                             "fit", "fit-residual", "fit-no-plane"]
+                                             "bbox", "fit", "fit-residual", "fit-no-plane"]
     changes = {name: _changed(base, ablations.variant_config(base, name))
                for name in ablations.variant_names(base)}
     assert changes["base"] == {}
@@ -45,6 +45,8 @@ def test_each_variant_changes_only_its_field(base):
     assert changes["scale-0.04"] == {"model.scales": ((0.03, 0.04), (0.04,)),
                                      "model.neighbours": ((64, 256), (256,)),
                                      "data.thetas": ((0.8, 0.5), (0.5,))}
+    assert changes["bbox"] == {"model.neighbourhood": ("knn", "bbox"),
+                               "model.neighbours": ((64, 256), ())}
     assert changes["fit"] == {"model.normal_head": ("regress", "weighted_fit")}
     assert changes["fit-residual"] == {"model.normal_head": ("regress", "weighted_fit"),
                                        "model.fit_residual": (False, True)}
@@ -52,6 +54,14 @@ def test_each_variant_changes_only_its_field(base):
                                        "train.plane_loss_weight": (1.0, 0.0)}
     for name in ablations.variant_names(base):
         cfg.validate(ablations.variant_config(base, name))
+
+
+def test_a_ball_config_has_no_bbox_variant(base):
+    balls = cfg.validate(dataclasses.replace(base, model=dataclasses.replace(
+        base.model, neighbourhood="bbox", neighbours=())))
+    assert "bbox" not in ablations.variant_names(balls)
+    with pytest.raises(ConfigError, match="must be knn ones"):
+        ablations.variant_config(balls, "bbox")
 
 
 def test_unknown_variants_and_test_lists_are_refused(base, tmp_path):
@@ -64,6 +74,9 @@ def test_unknown_variants_and_test_lists_are_refused(base, tmp_path):
                         "--out", str(tmp_path / "out")])
     with pytest.raises(ConfigError, match="at least two distinct seeds"):
         ablations.main(["--data", str(tmp_path), "--seeds", "0", "--out", str(tmp_path)])
+    with pytest.raises(ConfigError, match="an angle in"):
+        ablations.main(["--data", str(tmp_path), "--filter", "12", "--filter-angle", "90",
+                        "--out", str(tmp_path)])
 
 
 def test_the_table_gives_each_variants_seeds_and_spread():
@@ -72,3 +85,36 @@ def test_the_table_gives_each_variants_seeds_and_spread():
     markdown, summary = ablations.table(results)
     assert "| fit | 9.00 | 10.00 | 9.50 | 0.71 | 1.00 | -13.6% |" in markdown
     assert summary["base"]["sd"] == pytest.approx(2 ** 0.5)
+
+
+def test_the_filter_score_is_the_whole_cloud_prediction_at_the_scored_points(tmp_path):
+    """`score` with a filter: at the scored points, the filtered normals equal those of a
+    whole-cloud prediction with the network everywhere (`cloud_normals`, the exact preset
+    with the filter on), and the unfiltered ones the network's alone."""
+    from jaxnormals.datasets.builtin import ensure_builtin
+    from jaxnormals.inference import cloud_normals, export_model, random_model, run_network
+    from jaxnormals.io import read_pcpnet_cloud
+    from jaxnormals.metrics import rmse_deg
+    from jaxnormals.options import options_from
+
+    data = ensure_builtin(tmp_path / "data", num_points=1500, num_pidx=40, progress=False)
+    (data / "val1.txt").write_text("capsule100k_noise_white_1.00e-02\n")
+    config = cfg.override(cfg.load_preset(ROOT / "configs" / "tiny.py"),
+                          ["model.scales=0.03,0.05", "model.neighbourhood=knn",
+                           "model.neighbours=16,32"])
+    model = random_model(config, seed=3)
+    export_model(model, tmp_path / "run")
+    plain, filtered = ablations.score(tmp_path / "run", data, "val1.txt", points=30,
+                                      filter_k=6, filter_angle=40.0)
+    cloud = read_pcpnet_cloud(data, "capsule100k_noise_white_1.00e-02", require_normals=True)
+    query = cloud.pidx[:30]
+    alone = run_network(model, cloud.points, query).normals
+    assert plain["capsule100k_noise_white_1.00e-02"] == pytest.approx(
+        rmse_deg(alone, cloud.normals[query]), abs=1e-5)
+    options = options_from(preset="exact", settings=[
+        "inference.filter_neighbours=6", "inference.filter_angle=40"])
+    whole = cloud_normals(model, cloud.points, options).normals[query]
+    assert filtered["capsule100k_noise_white_1.00e-02"] == pytest.approx(
+        rmse_deg(whole, cloud.normals[query]), abs=1e-4)
+    assert filtered["capsule100k_noise_white_1.00e-02"] != pytest.approx(
+        plain["capsule100k_noise_white_1.00e-02"], abs=1e-3)
