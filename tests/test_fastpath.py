@@ -143,6 +143,69 @@ def test_the_wide_tier_takes_noisy_flat_points_with_their_wide_pca_normal(tiny_k
     assert summary["fast_shares"] == pytest.approx([first.mean()])
 
 
+def _counting_pca(monkeypatch) -> list[int]:
+    """Patch the tiers' PCA to record how many points each call tests; returns the list."""
+    tested: list[int] = []
+    pca = baselines.pca_with_variation
+
+    def counted(points, query_indices=None, **kwargs):
+        tested.append(len(points) if query_indices is None else len(query_indices))
+        return pca(points, query_indices, **kwargs)
+
+    monkeypatch.setattr(baselines, "pca_with_variation", counted)
+    return tested
+
+
+def test_the_wide_tier_tests_at_the_shared_tiers_anchors_and_shares_their_verdict(
+        tiny_knn, monkeypatch):
+    pts = _noisy_plane_with_a_ridge()
+    n = len(pts)
+    wide_pca, wide = baselines.pca_with_variation(
+        pts, None, k=tiny_knn.config.inference.wide_neighbours)
+    exact = wide < 0.01
+    settings = ("inference.fast_variation=0.0", "inference.wide_variation=0.01")
+    sharing_on = ("inference.share_angle=16", "inference.share_stride=4",
+                  "inference.share_neighbours=48", "inference.share_min_anchors=6")
+    tested = _counting_pca(monkeypatch)
+    result = predict_with(tiny_knn, pts, None, *settings, *sharing_on)
+    # the PCA ran at a quarter of the points (the anchors) and a few at the square's edge
+    # (fewer than 6 anchors among their 48 nearest), not at all of them
+    assert 0.25 * n <= sum(tested) < 0.32 * n
+    taken = result.sources == stages.WIDE_PCA
+    assert "tested at every 4th point and shared" in " ".join(result.summary["stages"])
+    # the same points as the test at every point, within a few at the border of the flat
+    # part, with nearly the same normals
+    assert (taken == exact).mean() > 0.97
+    error = np.degrees(np.arccos(np.clip(np.abs(np.sum(result.normals * wide_pca, 1)), 0,
+                                         1)))[taken & exact]
+    assert np.quantile(error, 0.95) < 1.0 and error.max() < 5.0
+    # the shared tier's settings off: the test at every point, exactly
+    tested.clear()
+    alone = predict_with(tiny_knn, pts, None, *settings, "inference.share_angle=0")
+    assert sum(tested) == n
+    np.testing.assert_array_equal(alone.sources == stages.WIDE_PCA, exact)
+    np.testing.assert_array_equal(alone.normals[exact], wide_pca[exact])
+
+
+def test_on_a_sparse_query_the_shared_wide_tier_tests_each_point_itself(tiny_knn,
+                                                                        monkeypatch):
+    """Every 8th point: too few anchors near any of them, so each gets its own test (the
+    verdict of the test at every point) instead of none."""
+    pts = _noisy_plane_with_a_ridge()
+    query = np.arange(0, len(pts), 8)
+    wide_pca, wide = baselines.pca_with_variation(
+        pts, query, k=tiny_knn.config.inference.wide_neighbours)
+    tested = _counting_pca(monkeypatch)
+    result = predict_with(tiny_knn, pts, query, "inference.fast_variation=0.0",
+                          "inference.wide_variation=0.01", "inference.share_angle=16")
+    assert sum(tested) > 0.95 * query.size
+    taken = result.sources == stages.WIDE_PCA
+    assert (wide < 0.01).mean() > 0.5
+    assert (taken == (wide < 0.01)).mean() > 0.99
+    own = taken & np.all(result.normals == wide_pca, axis=1)
+    assert own.sum() > 0.95 * taken.sum()
+
+
 def test_the_wide_tier_is_dropped_on_clouds_smaller_than_its_neighbourhood(tiny_knn):
     pts = _noisy_plane_with_a_ridge(200)
     result = predict_with(tiny_knn, pts, None, "inference.fast_variation=0.01",

@@ -87,6 +87,54 @@ def test_anchor_normals_must_match_the_anchors():
                                    neighbours=8, min_anchors=1, max_angle=5.0)
 
 
+def test_a_flat_test_is_shared_from_the_anchors_by_their_majority():
+    """`share_flat` on the roof with a made-up verdict: flat where x < 0.5."""
+    pts, truth = _roof()
+    tree = cKDTree(pts)
+    centres = np.arange(len(pts))
+    flat_side = pts[:, 0] < 0.5
+    calls = []
+
+    def flat_pca(rows):
+        calls.append(rows)
+        return truth[centres[rows]].astype(np.float32), flat_side[centres[rows]]
+
+    normals, flat, shared = sharing.share_flat(pts, tree, centres, flat_pca, stride=4,
+                                               neighbours=16, min_anchors=2, max_angle=5.0)
+    anchors = sharing.anchor_positions(tree, centres, 4)
+    np.testing.assert_array_equal(calls[0], anchors)
+    is_anchor = np.isin(centres, anchors)
+    np.testing.assert_array_equal(flat[is_anchor], flat_side[is_anchor])
+    assert not shared[is_anchor].any()
+    # a non-anchor: flat where at least 2 of its anchors are, more than half of them, and
+    # they agree (away from the crease they do); not flat at the crease
+    rest = centres[~is_anchor]
+    _, near = tree.query(pts[rest], k=16)
+    near_anchor = np.isin(near, anchors)
+    votes = (near_anchor & flat_side[near]).sum(axis=1)
+    expected = (votes >= 2) & (2 * votes > near_anchor.sum(axis=1))
+    # only the anchors were tested, and the few points with fewer than 2 anchors near
+    few = near_anchor.sum(axis=1) < 2
+    np.testing.assert_array_equal(np.sort(np.concatenate(calls[1:])), rest[few])
+    assert 0 < few.sum() < 0.03 * len(pts)
+    expected[few] = flat_side[rest][few]
+    spacing = 2 / 119
+    away = np.abs(pts[rest, 0]) > 4 * spacing
+    np.testing.assert_array_equal(flat[rest][away], expected[away])
+    assert 0 < (expected[away] != flat_side[rest][away]).sum() < 0.02 * away.sum()
+    # at the crease, where its anchors lie on both planes, they disagree: not flat
+    crease = np.abs(pts[rest, 0]) < spacing
+    both = (near_anchor & (pts[near, 0] < 0)).any(axis=1) & \
+        (near_anchor & (pts[near, 0] > 0)).any(axis=1)
+    assert (crease & both & ~few).sum() > 40 and not flat[rest][crease & both & ~few].any()
+    np.testing.assert_array_equal(shared[rest], flat[rest] & ~few)
+    # away from the crease, the mean of equal normals (near it, anchors all on one plane
+    # may lend theirs to a point on the other, as in the shared tier)
+    off_crease = flat & (np.abs(pts[:, 0]) > 4 * spacing)
+    cosine = np.abs(np.sum(normals[off_crease] * truth[off_crease], axis=1))
+    assert cosine.min() > 1 - 1e-6
+
+
 def _smooth_sheet(n=4000, seed=0):
     rng = np.random.default_rng(seed)
     xy = rng.uniform(-1, 1, (n, 2))

@@ -13,6 +13,10 @@ Where the network runs, its normal is exactly the full network's (knn patches de
 network gave within a few point spacings. The figures that chose the defaults are in
 bench/README.md ("The shared tier").
 
+The wide flat-PCA tier shares its PCA the same way (`share_flat`): a 512-point PCA at every
+point of a noisy million-point cloud costs more than the network time it saves, at the
+anchors alone it does not.
+
 `predict_shared` runs the tier piece by piece in space (the network at the anchors a piece
 needs, then at the piece's points the anchors leave), so a progress bar advances at the
 whole tier's mean rate and memory stays bounded; its result is the one rule above, whatever
@@ -22,6 +26,9 @@ the pieces (`anchor_agreement` is the same rule on anchors known in advance).
 from __future__ import annotations
 
 from collections.abc import Callable
+
+__all__ = ["SHARE_PIECE", "agrees", "anchor_agreement", "anchor_positions", "predict_shared",
+           "share_flat", "share_from_anchors"]
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -202,3 +209,69 @@ def predict_shared(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
     if last.size:
         normals[last] = network(last)
     return normals, shared
+
+
+def share_flat(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
+               flat_pca: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], *,
+               stride: int, neighbours: int, min_anchors: int, max_angle: float,
+               on_shared: Callable[[int], None] | None = None, workers: int = -1
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A flat-PCA test shared from anchors: which of `centres` are flat, and their normals.
+
+    `flat_pca` runs at the anchors (`anchor_positions`); each other point looks at the
+    anchors among its `neighbours` nearest cloud points:
+
+    - at least `min_anchors` of them flat, more than half of them flat, and every flat one
+      within `max_angle` degrees of their mean: flat, with that mean;
+    - fewer than `min_anchors` anchors at all (a sparse query, the cloud's edge): its own
+      `flat_pca`, exactly as without sharing;
+    - otherwise (too few flat anchors, most of them not flat, or flat ones that disagree):
+      not flat here, for the tiers after this one, with no PCA of its own.
+
+    Every call of `flat_pca` gets rows that depend on the cloud and the settings only (the
+    anchors, then each SHARE_PIECE of points in the tree's order), so processes that share
+    its work stay in step.
+
+    Args:
+      points, tree, centres, stride, neighbours, min_anchors, max_angle, on_shared, workers:
+        as `predict_shared`.
+      flat_pca: rows (R,) int positions into `centres` -> ((R, 3) float32 normals, (R,) bool
+        flat) there.
+    Returns:
+      (M, 3) float32 unit normals (defined where flat), (M,) bool flat, and (M,) bool shared
+      (the flat points given the anchors' mean; the other flat ones had their own PCA).
+    """
+    _check(neighbours, min_anchors)
+    neighbours = min(int(neighbours), tree.n)
+    m = centres.size
+    anchors = anchor_positions(tree, centres, stride)
+    normals = np.zeros((m, 3), dtype=np.float32)
+    flat = np.zeros(m, dtype=bool)
+    shared = np.zeros(m, dtype=bool)
+    normals[anchors], flat[anchors] = flat_pca(anchors)
+    anchor_of_point = np.full(tree.n, -1, dtype=np.int64)  # cloud index -> anchor row
+    anchor_of_point[centres[anchors]] = anchors
+    flat_of_point = np.full(tree.n, -1, dtype=np.int64)    # the same, flat anchors only
+    flat_of_point[centres[anchors[flat[anchors]]]] = anchors[flat[anchors]]
+    is_anchor = np.zeros(m, dtype=bool)
+    is_anchor[anchors] = True
+    rest = np.flatnonzero(~is_anchor)
+    rest = rest[tree_order(tree, centres[rest])]
+    for start in range(0, rest.size, SHARE_PIECE):
+        rows = rest[start:start + SHARE_PIECE]
+        _, near = tree.query(points[centres[rows]], k=neighbours, workers=workers)
+        near = near.reshape(rows.size, neighbours)
+        anchor_count = (anchor_of_point[near] >= 0).sum(axis=1)
+        mean, flat_count, min_cosine = _agreement(normals, flat_of_point[near])
+        del near
+        take = (2 * flat_count > anchor_count) & agrees(flat_count, min_cosine,
+                                                        min_anchors=min_anchors,
+                                                        max_angle=max_angle)
+        normals[rows[take]] = mean[take]
+        flat[rows[take]] = shared[rows[take]] = True
+        if on_shared is not None:
+            on_shared(int(take.sum()))
+        own = rows[anchor_count < min_anchors]
+        if own.size:
+            normals[own], flat[own] = flat_pca(own)
+    return normals, flat, shared

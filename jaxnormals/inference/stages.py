@@ -7,7 +7,9 @@ of them (returns their positions, normals and sources) and reports one line of t
     flat PCA    the PCA normal of the inference.fast_neighbours nearest points where they are
                 flatter than inference.fast_variation (clean flat regions)
     wide PCA    of the rest, the PCA normal of inference.wide_neighbours points where they are
-                flatter than inference.wide_variation (noisy dense scans; the fast preset)
+                flatter than inference.wide_variation (noisy dense scans; the fast preset);
+                with the shared tier on, tested at its anchors and shared between them
+                (`sharing.share_flat`)
     shared      knn models: the network at every share_stride-th point (the anchors), their
                 agreeing mean between them, the network where they disagree (`sharing`)
     network     the network (`run_network`) at every point left
@@ -169,13 +171,16 @@ def _not_overridden(run: _Run, what: str) -> str:
 
 
 def flat_pca_stage(run: _Run, left: np.ndarray, *, k: int, threshold: float,
-                   source: int) -> StageResult:
+                   source: int, shared: bool = False) -> StageResult:
     """PCA normals at the points of `left` whose `k`-point neighbourhood has a surface
     variation below `threshold` (`baselines.pca_with_variation`).
 
     On more than TIER_PROBE_FROM points it first tests TIER_PROBE of them, evenly spread,
-    and answers none when fewer than TIER_MIN_SHARE of those pass. Across processes each
-    computes its share of the candidates and the shares are gathered.
+    and answers none when fewer than TIER_MIN_SHARE of those pass. With `shared` and the
+    shared tier on (share_angle > 0), the test runs at the shared tier's anchors and its
+    verdict is shared between them (`sharing.share_flat`, with the share_* settings);
+    otherwise at every point. Across processes each computes its share of the PCA and the
+    shares are gathered.
     """
     name = SOURCE_NAMES[source]
     if threshold <= 0:
@@ -193,22 +198,37 @@ def flat_pca_stage(run: _Run, left: np.ndarray, *, k: int, threshold: float,
         if np.mean(variation < threshold) < TIER_MIN_SHARE:
             return StageResult.nothing(f"{name}: 0% (a probe of {TIER_PROBE} points found "
                                        f"too few flat: skipped)")
-    lo, hi = distributed.process_rows(left.size) if run.split else (0, left.size)
-    candidates = query[left[lo:hi]]
-    flat = np.zeros(candidates.size, dtype=bool)
-    normals = np.empty((candidates.size, 3), dtype=np.float32)
-    for start in range(0, candidates.size, TIER_PIECE):
-        piece = slice(start, start + TIER_PIECE)
-        normals[piece], variation = baselines.pca_with_variation(
-            points, candidates[piece], k=k, tree=run.tree, workers=-1,
-            source=run.name, rank=run.rank, checked=True)
-        flat[piece] = variation < threshold
-        if not run.split:
-            run.bar.update(int(flat[piece].sum()))
-    if run.split:  # the flat points and their normals of every share
-        flat = distributed.gather_rows(flat)
-        normals = distributed.gather_rows(normals)
-        run.bar.update(int(flat.sum()))
+
+    def flat_pca(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((R, 3) normals, (R,) flat) at left[rows], TIER_PIECE at a time, the flat ones
+        counted on the bar."""
+        lo, hi = distributed.process_rows(rows.size) if run.split else (0, rows.size)
+        candidates = query[left[rows[lo:hi]]]
+        flat = np.zeros(candidates.size, dtype=bool)
+        normals = np.empty((candidates.size, 3), dtype=np.float32)
+        for start in range(0, candidates.size, TIER_PIECE):
+            piece = slice(start, start + TIER_PIECE)
+            normals[piece], variation = baselines.pca_with_variation(
+                points, candidates[piece], k=k, tree=run.tree, workers=-1,
+                source=run.name, rank=run.rank, checked=True)
+            flat[piece] = variation < threshold
+            if not run.split:
+                run.bar.update(int(flat[piece].sum()))
+        if run.split:  # the flat points and their normals of every share
+            flat = distributed.gather_rows(flat)
+            normals = distributed.gather_rows(normals)
+            run.bar.update(int(flat.sum()))
+        return normals, flat
+
+    s = run.settings
+    if shared and s.share_angle > 0:
+        normals, flat, _ = sharing.share_flat(
+            points, run.tree, query[left], flat_pca, stride=s.share_stride,
+            neighbours=s.share_neighbours, min_anchors=s.share_min_anchors,
+            max_angle=s.share_angle, on_shared=run.bar.update)
+        where += f", tested at every {s.share_stride}th point and shared"
+    else:
+        normals, flat = flat_pca(np.arange(left.size))
     taken = left[flat]
     return StageResult(taken, normals[flat], np.full(taken.size, source, np.int8),
                        f"{name}: {_percent(taken.size / query.size)} ({where})"
@@ -397,7 +417,8 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
         lambda left: flat_pca_stage(run, left, k=settings.fast_neighbours,
                                     threshold=settings.fast_variation, source=FLAT_PCA),
         lambda left: flat_pca_stage(run, left, k=settings.wide_neighbours,
-                                    threshold=settings.wide_variation, source=WIDE_PCA),
+                                    threshold=settings.wide_variation, source=WIDE_PCA,
+                                    shared=True),
         lambda left: shared_stage(run, left),
         lambda left: network_stage(run, left),
     ]
