@@ -195,7 +195,9 @@ def test_the_command_reports_the_shared_tier(tiny_knn, tmp_path, capsys):
     assert ", shared " in capsys.readouterr().out
 
 
-def test_one_progress_bar_counts_every_point_once(tiny_knn, monkeypatch):
+@pytest.mark.parametrize("wide", [(), ("inference.wide_variation=0.006",)],
+                         ids=["", "wide-shared"])
+def test_one_progress_bar_counts_every_point_once(tiny_knn, monkeypatch, wide):
     from tqdm.auto import tqdm
 
     from jaxnormals.inference import stages
@@ -212,6 +214,8 @@ def test_one_progress_bar_counts_every_point_once(tiny_knn, monkeypatch):
     rough = pts[:, 0] > 0  # noisy there: the fast path takes the other half
     pts[rough, 2] += 0.02 * np.random.default_rng(3).standard_normal(rough.sum())
     summary = predict_with(tiny_knn, pts, None, "inference.fast_variation=0.002",
-                           "inference.share_angle=10.0", progress=True).summary
+                           "inference.share_angle=10.0", *wide, progress=True).summary
     assert 0 < summary["fast_share"] < 1 and summary["shared_share"] > 0  # all three count
+    if wide:  # and the wide tier, tested at anchors and shared
+        assert 0 < summary["shares"]["wide PCA"] < 1 and "and shared" in summary["stages"][1]
     assert closed[0] == (len(pts), len(pts))  # (tqdm may close again when collected)
