@@ -195,6 +195,16 @@ def test_the_command_reports_the_shared_tier(tiny_knn, tmp_path, capsys):
     assert ", shared " in capsys.readouterr().out
 
 
+def test_the_summary_names_the_anchors_stride_in_words(tiny_knn):
+    from jaxnormals.inference import stages
+
+    assert [stages._ordinal(n) for n in (2, 3, 4, 11, 12, 21, 22, 101)] == \
+        ["2nd", "3rd", "4th", "11th", "12th", "21st", "22nd", "101st"]
+    lines = predict_with(tiny_knn, _smooth_sheet(3000), None, "inference.share_angle=10",
+                         "inference.share_stride=2").summary["stages"]
+    assert any("at every 2nd point" in line for line in lines)
+
+
 @pytest.mark.parametrize("wide", [(), ("inference.wide_variation=0.006",)],
                          ids=["", "wide-shared"])
 def test_one_progress_bar_counts_every_point_once(tiny_knn, monkeypatch, wide):

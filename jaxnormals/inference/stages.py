@@ -166,6 +166,12 @@ def _percent(share: float) -> str:
     return "0%" if share == 0 else "<1%" if share < 0.005 else f"{share:.0%}"
 
 
+def _ordinal(n: int) -> str:
+    """2 -> "2nd", 4 -> "4th", 11 -> "11th", 23 -> "23rd"."""
+    suffix = "th" if n % 100 in (11, 12, 13) else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{suffix}"
+
+
 def _not_overridden(run: _Run, what: str) -> str:
     return f" ({what}: the neighbourhood override does not apply)" if run.overridden else ""
 
@@ -226,7 +232,7 @@ def flat_pca_stage(run: _Run, left: np.ndarray, *, k: int, threshold: float,
             points, run.tree, query[left], flat_pca, stride=s.share_stride,
             neighbours=s.share_neighbours, min_anchors=s.share_min_anchors,
             max_angle=s.share_angle, on_shared=run.bar.update)
-        where += f", tested at every {s.share_stride}th point and shared"
+        where += f", tested at every {_ordinal(s.share_stride)} point and shared"
     else:
         normals, flat = flat_pca(np.arange(left.size))
     taken = left[flat]
@@ -253,7 +259,7 @@ def shared_stage(run: _Run, left: np.ndarray) -> StageResult:
     sources = np.where(shared, np.int8(SHARED), np.int8(NETWORK))
     return StageResult(left, normals, sources,
                        f"shared: {_percent(shared.sum() / run.query.size)} (the mean of the "
-                       f"network's normals at every {s.share_stride}th point, where those "
+                       f"network's normals at every {_ordinal(s.share_stride)} point, where those "
                        f"among the {s.share_neighbours} nearest agree within "
                        f"{s.share_angle:g} degrees)"
                        + _not_overridden(run, f"{s.share_neighbours} points"))
