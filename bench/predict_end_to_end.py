@@ -26,14 +26,20 @@ import numpy as np
 import trimesh
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # the full-network comparison imports the package
+sys.path.insert(0, str(ROOT))  # the package, as the predict command runs it
+
+from jaxnormals.metrics import rmse_deg  # noqa: E402
 
 
-def _rmse(normals: np.ndarray, truth: np.ndarray) -> float:
-    a = np.asarray(normals, np.float64)
-    b = np.asarray(truth, np.float64)
-    cos = np.abs(np.sum(a * b, 1)) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
-    return float(np.sqrt(np.mean(np.degrees(np.arccos(np.clip(cos, 0, 1))) ** 2)))
+def noisy_cloud(mesh_path: Path, points: int, noise: float, rng: np.random.Generator
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """`points` samples of a mesh's surface with Gaussian noise of sigma `noise` times its
+    bounding-box diagonal: (points, 3) float64 positions and their faces' (points, 3) unit
+    normals."""
+    mesh = trimesh.load(mesh_path, force="mesh", process=False)
+    pts, face = trimesh.sample.sample_surface(mesh, points, seed=rng)
+    diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    return pts + rng.standard_normal(pts.shape) * noise * diag, np.asarray(mesh.face_normals)[face]
 
 
 def main() -> None:
@@ -53,11 +59,7 @@ def main() -> None:
     work = Path(args.workdir or tempfile.mkdtemp(prefix="jaxnormals-e2e-"))
     work.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(0)
-    mesh = trimesh.load(args.mesh, force="mesh", process=False)
-    pts, face = trimesh.sample.sample_surface(mesh, args.points, seed=rng)
-    truth = np.asarray(mesh.face_normals)[face]
-    diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
-    pts = pts + rng.standard_normal(pts.shape) * args.noise * diag
+    pts, truth = noisy_cloud(args.mesh, args.points, args.noise, rng)
     cloud = work / f"cloud{args.points}.npy"
     np.save(cloud, pts.astype(np.float32))
     out = work / f"out{args.points}.npy"
@@ -84,7 +86,7 @@ def main() -> None:
         "user_s": round(after.ru_utime - before.ru_utime, 1),
         "system_s": round(after.ru_stime - before.ru_stime, 1),
         "summary": done.stdout.strip().splitlines()[-2:],
-        "fast_rmse_deg": round(_rmse(normals[check], truth[check]), 3),
+        "fast_rmse_deg": round(rmse_deg(normals[check], truth[check]), 3),
     }
     if not args.no_full:
         from jaxnormals import inference
@@ -93,8 +95,8 @@ def main() -> None:
         model = inference.resolve_model(None if args.ckpt == "default" else args.ckpt)
         full = inference.cloud_normals(model, pts, PredictOptions(preset="exact"),
                                        query_indices=check).normals
-        record["full_rmse_deg"] = round(_rmse(full, truth[check]), 3)
-        record["fast_vs_full_rmse_deg"] = round(_rmse(normals[check], full), 3)
+        record["full_rmse_deg"] = round(rmse_deg(full, truth[check]), 3)
+        record["fast_vs_full_rmse_deg"] = round(rmse_deg(normals[check], full), 3)
     record["cpus"] = os.cpu_count()
     print(json.dumps(record))
 

@@ -20,27 +20,19 @@ import time
 from pathlib import Path
 
 import numpy as np
-import trimesh
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from predict_end_to_end import noisy_cloud  # noqa: E402  (bench/predict_end_to_end.py)
 from sampler import machine  # noqa: E402  (bench/sampler.py)
 
 from jaxnormals import baselines  # noqa: E402
 from jaxnormals.config import InferenceConfig  # noqa: E402
 from jaxnormals.inference import sharing  # noqa: E402
+from jaxnormals.metrics import angle_errors_deg, rmse_deg  # noqa: E402
 from jaxnormals.sampling import leaf_rank  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    cos = np.abs(np.sum(a * b, 1)) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
-    return np.degrees(np.arccos(np.clip(cos, 0, 1)))
-
-
-def _rmse(a: np.ndarray, b: np.ndarray) -> float:
-    return round(float(np.sqrt(np.mean(_angles(a, b) ** 2))), 3)
 
 
 def main() -> None:
@@ -55,11 +47,8 @@ def main() -> None:
     args = p.parse_args()
 
     rng = np.random.default_rng(0)
-    mesh = trimesh.load(args.mesh, force="mesh", process=False)
-    pts, face = trimesh.sample.sample_surface(mesh, args.points, seed=rng)
-    truth = np.asarray(mesh.face_normals)[face]
-    diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
-    pts = (pts + rng.standard_normal(pts.shape) * args.noise * diag).astype(np.float32)
+    pts, truth = noisy_cloud(args.mesh, args.points, args.noise, rng)
+    pts = pts.astype(np.float32)
     tree = cKDTree(pts)
     rank = leaf_rank(tree)
     every = np.arange(args.points)
@@ -88,10 +77,11 @@ def main() -> None:
         "flat_from_anchors": round(float(shared.mean()), 4),
         "flat_every_point": round(float(own_flat.mean()), 4),
         "same_verdict": round(float(np.mean(flat[check] == own_flat)), 4),
-        "rmse_shared_deg": _rmse(normals[flat], truth[flat]),
-        "rmse_every_point_deg": _rmse(own_normals[own_flat], truth[check][own_flat]),
+        "rmse_shared_deg": round(rmse_deg(normals[flat], truth[flat]), 3),
+        "rmse_every_point_deg": round(rmse_deg(own_normals[own_flat], truth[check][own_flat]),
+                                      3),
         "angle_between_p50_p99_deg": [round(float(q), 3) for q in np.quantile(
-            _angles(normals[check][both], own_normals[both]), [0.5, 0.99])],
+            angle_errors_deg(normals[check][both], own_normals[both]), [0.5, 0.99])],
         "shared_s": round(shared_s, 1), "every_point_s": round(own_s, 1),
         "machine": machine()}))
 

@@ -25,16 +25,16 @@ the pieces (`anchor_agreement` is the same rule on anchors known in advance).
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
-__all__ = ["SHARE_PIECE", "agrees", "anchor_agreement", "anchor_positions", "predict_shared",
-           "share_flat", "share_from_anchors"]
+from collections.abc import Callable, Iterator
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from jaxnormals.errors import InputError
 from jaxnormals.sampling import tree_order
+
+__all__ = ["SHARE_PIECE", "agrees", "anchor_agreement", "anchor_positions", "predict_shared",
+           "share_flat", "share_from_anchors"]
 
 # Points per piece of the tier (one cKDTree query, one agreement test, two network calls):
 # as fast as larger pieces, at a lower peak memory (the figures: bench/README.md, "Figures
@@ -56,6 +56,30 @@ def anchor_positions(tree: cKDTree, centres: np.ndarray, stride: int) -> np.ndar
     if stride < 2:
         raise InputError(f"the shared tier's stride must be >= 2, got {stride}")
     return np.sort(tree_order(tree, centres)[::stride])
+
+
+def _position_of_point(n: int, centres: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """(n,) int64: a cloud index -> its position in `centres` where that is one of
+    `positions`, -1 elsewhere (an anchor's row of a piece's neighbours)."""
+    position = np.full(n, -1, dtype=np.int64)
+    position[centres[positions]] = positions
+    return position
+
+
+def _pieces_between(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
+                    anchors: np.ndarray, neighbours: int, workers: int
+                    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """The positions of `centres` other than `anchors`, SHARE_PIECE at a time in the tree's
+    order: yields (rows (R,), (R, neighbours) the cloud indices nearest to each)."""
+    is_anchor = np.zeros(centres.size, dtype=bool)
+    is_anchor[anchors] = True
+    rest = np.flatnonzero(~is_anchor)
+    rest = rest[tree_order(tree, centres[rest])]
+    for start in range(0, rest.size, SHARE_PIECE):
+        rows = rest[start:start + SHARE_PIECE]
+        # not kept in this frame: the caller frees it before its network calls
+        yield rows, tree.query(points[centres[rows]], k=neighbours,
+                               workers=workers)[1].reshape(rows.size, neighbours)
 
 
 def _agreement(normals: np.ndarray, anchor_row: np.ndarray
@@ -176,19 +200,12 @@ def predict_shared(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
     neighbours = min(int(neighbours), tree.n)
     m = centres.size
     anchors = anchor_positions(tree, centres, stride)
-    is_anchor = np.zeros(m, dtype=bool)
-    is_anchor[anchors] = True
-    anchor_of_point = np.full(tree.n, -1, dtype=np.int64)  # cloud index -> anchor row
-    anchor_of_point[centres[anchors]] = anchors
+    anchor_of_point = _position_of_point(tree.n, centres, anchors)
     normals = np.zeros((m, 3), dtype=np.float32)
     known = np.zeros(m, dtype=bool)
     shared = np.zeros(m, dtype=bool)
-    rest = np.flatnonzero(~is_anchor)
-    rest = rest[tree_order(tree, centres[rest])]
-    for start in range(0, rest.size, SHARE_PIECE):
-        rows = rest[start:start + SHARE_PIECE]
-        _, near = tree.query(points[centres[rows]], k=neighbours, workers=workers)
-        anchor_row = anchor_of_point[near.reshape(rows.size, neighbours)]
+    for rows, near in _pieces_between(points, tree, centres, anchors, neighbours, workers):
+        anchor_row = anchor_of_point[near]
         del near  # the network runs next: hold only what the piece still needs
         needed = np.unique(anchor_row[anchor_row >= 0])
         needed = needed[~known[needed]]
@@ -249,18 +266,9 @@ def share_flat(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
     flat = np.zeros(m, dtype=bool)
     shared = np.zeros(m, dtype=bool)
     normals[anchors], flat[anchors] = flat_pca(anchors)
-    anchor_of_point = np.full(tree.n, -1, dtype=np.int64)  # cloud index -> anchor row
-    anchor_of_point[centres[anchors]] = anchors
-    flat_of_point = np.full(tree.n, -1, dtype=np.int64)    # the same, flat anchors only
-    flat_of_point[centres[anchors[flat[anchors]]]] = anchors[flat[anchors]]
-    is_anchor = np.zeros(m, dtype=bool)
-    is_anchor[anchors] = True
-    rest = np.flatnonzero(~is_anchor)
-    rest = rest[tree_order(tree, centres[rest])]
-    for start in range(0, rest.size, SHARE_PIECE):
-        rows = rest[start:start + SHARE_PIECE]
-        _, near = tree.query(points[centres[rows]], k=neighbours, workers=workers)
-        near = near.reshape(rows.size, neighbours)
+    anchor_of_point = _position_of_point(tree.n, centres, anchors)
+    flat_of_point = _position_of_point(tree.n, centres, anchors[flat[anchors]])
+    for rows, near in _pieces_between(points, tree, centres, anchors, neighbours, workers):
         anchor_count = (anchor_of_point[near] >= 0).sum(axis=1)
         mean, flat_count, min_cosine = _agreement(normals, flat_of_point[near])
         del near
