@@ -14,6 +14,12 @@ variant: the mean over clouds of the per-cloud RMSE at all points and at the `.p
 the same prediction, per point count and per noise level (read from the names), the seconds,
 the network's share of the points, and the change against the first variant and against
 `--against` (a variant's name; the first by default).
+
+``--strays N`` also runs each variant on the cloud with N far stray points appended
+(`datasets.meshes.far_points`: 2-5 bounding-box diagonals away) and reports, at the cloud's
+own points, that prediction's RMSE, the share of points whose normal moved by more than
+0.01 degrees and the largest move: what strays change on a whole cloud, where the shared
+tier's anchors follow the cloud tree's leaf order.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from inference_variants import groups_of  # noqa: E402  (bench/inference_variant
 from sampler import machine  # noqa: E402  (bench/sampler.py)
 
 from jaxnormals import inference, io, metrics  # noqa: E402
+from jaxnormals.datasets.meshes import far_points  # noqa: E402
 from jaxnormals.options import PredictOptions  # noqa: E402
 
 
@@ -64,6 +71,8 @@ def main() -> None:
     p.add_argument("--variant", action="append", required=True, metavar="NAME=PRESET[,...]")
     p.add_argument("--against", default=None, help="the variant the changes are against")
     p.add_argument("--out", type=Path, default=None, help="also write the JSON lines here")
+    p.add_argument("--strays", type=int, default=0,
+                   help="also predict each cloud with this many far stray points appended")
     args = p.parse_args()
     variants = dict(parse_variant(v) for v in args.variant)
     against = args.against or next(iter(variants))
@@ -88,6 +97,19 @@ def main() -> None:
                 "seconds": seconds,
                 "network_share": result.summary["shares"].get("network", 0.0)})
             line.append(f"{variant} {rows[variant][-1]['rmse']:.3f} ({seconds:.0f} s)")
+            if args.strays:
+                far = far_points(cloud.points.astype(np.float64), args.strays,
+                                 np.random.default_rng([0, i]))
+                strayed = inference.cloud_normals(
+                    model, np.concatenate([cloud.points, far.astype(np.float32)]), options,
+                    name=name).normals[:len(cloud.points)]
+                moved = metrics.angle_errors_deg(strayed, result.normals)
+                rows[variant][-1].update({
+                    "rmse_strays": metrics.rmse_deg(strayed, cloud.normals),
+                    "moved_share": float(np.mean(moved > 0.01)),
+                    "max_move_deg": float(moved.max())})
+                line.append(f"with strays {rows[variant][-1]['rmse_strays']:.3f}, "
+                            f"{rows[variant][-1]['moved_share']:.2%} moved")
         print(f"[{i + 1}/{len(names)}] {name}, {len(cloud.points)} points: " + ", ".join(line),
               file=sys.stderr, flush=True)
     lines = [{"note": f"python bench/whole_cloud.py {' '.join(sys.argv[1:])}",
@@ -102,6 +124,12 @@ def main() -> None:
             "seconds": round(float(np.sum([r["seconds"] for r in rows[variant]])), 1),
             "network_share": round(float(np.mean([r["network_share"]
                                                   for r in rows[variant]])), 4)})
+        if args.strays:
+            lines[-1].update({
+                "strays": args.strays, "rmse_strays": summarise(rows[variant], names,
+                                                                "rmse_strays"),
+                "moved_share": summarise(rows[variant], names, "moved_share"),
+                "max_move_deg": round(max(r["max_move_deg"] for r in rows[variant]), 4)})
     text = "\n".join(json.dumps(line) for line in lines)
     print(text)
     if args.out is not None:

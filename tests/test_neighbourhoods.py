@@ -110,6 +110,19 @@ def test_far_stray_points_leave_the_other_normals_unchanged(tiny_knn):
     np.testing.assert_array_equal(with_strays, ref)  # the same patches, so the same bits
 
 
+def test_far_stray_points_leave_a_whole_cloud_unchanged_without_the_shared_tier(tiny_knn):
+    # The network everywhere, then the neighbour filter: no patch and no neighbour list of a
+    # cloud point changes, so neither does its normal; the shared tier's anchors follow the
+    # tree's leaf order, which the strays change (docs/NEIGHBOURHOODS.md).
+    pts, _ = _noisy_sphere(3000, 0.003)
+    far = np.random.default_rng(5).standard_normal((20, 3)) * 100
+    options = PredictOptions(preset="exact", settings=("inference.filter_neighbours=12",))
+    ref = cloud_normals(tiny_knn, pts, options)
+    with_strays = cloud_normals(tiny_knn, np.concatenate([pts, far]), options)
+    assert ref.summary["shares"].get("network", 0.0) == 1.0
+    np.testing.assert_array_equal(with_strays.normals[:3000], ref.normals)
+
+
 def test_rescaled_or_translated_clouds_get_the_same_normals(tiny_knn):
     pts, _ = _noisy_sphere(4000, 0.003)
     query = np.arange(0, 4000, 5)

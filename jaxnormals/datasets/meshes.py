@@ -181,14 +181,23 @@ def convert_meshes(mesh_paths: Iterable[str | os.PathLike], out_dir: str | os.Pa
     return out
 
 
+def far_points(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, 3) float64 stray points 2-5 bounding-box diagonals from the centre of the
+    (N, 3) `points`' box, in random directions (`add_strays`' rule)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    direction = rng.standard_normal((count, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    return (lo + hi) / 2 + direction * rng.uniform(2, 5, (count, 1)) * np.linalg.norm(hi - lo)
+
+
 def add_strays(source: str | os.PathLike, out_dir: str | os.PathLike, *, count: int = 20,
                seed: int = 0, list_file: str = pcpnet.TEST_ALL_LIST) -> Path:
     """Copies the clouds of a list with `count` far stray points appended to each.
 
     The strays lie at 2-5 bounding-box diagonals from the cloud's centre in random
-    directions, with a placeholder normal (0, 0, 1); the ``.pidx`` is unchanged (strays are
-    never evaluated), and every list file of `source` naming these clouds is copied, so a
-    table of `out_dir` compares point for point with one of `source`.
+    directions (`far_points`), with a placeholder normal (0, 0, 1); the ``.pidx`` is
+    unchanged (strays are never evaluated), and every list file of `source` naming these
+    clouds is copied, so a table of `out_dir` compares point for point with one of `source`.
 
     Raises:
       ConfigError: count < 1. InputError: a missing list or cloud.
@@ -200,12 +209,8 @@ def add_strays(source: str | os.PathLike, out_dir: str | os.PathLike, *, count: 
     out.mkdir(parents=True, exist_ok=True)
     for k, name in enumerate(names):
         cloud = read_pcpnet_cloud(source, name, require_normals=False)
-        rng = np.random.default_rng([seed, k])
         pts = cloud.points.astype(np.float64)
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        direction = rng.standard_normal((count, 3))
-        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        far = (lo + hi) / 2 + direction * rng.uniform(2, 5, (count, 1)) * np.linalg.norm(hi - lo)
+        far = far_points(pts, count, np.random.default_rng([seed, k]))
         normals = None if cloud.normals is None else np.concatenate(
             [cloud.normals, np.tile(np.float32([0, 0, 1]), (count, 1))])
         write_pcpnet_cloud(out, PCPNetShape(name, np.concatenate([pts, far]).astype(np.float32),
