@@ -42,10 +42,12 @@ def _modules() -> list[tuple[str, ...]]:
 
 
 def _documents() -> list[Path]:
-    """The repository's markdown documents (none under hidden or build folders)."""
+    """The repository's markdown documents: none under hidden or build folders, none that git
+    ignores (the reports `evaluate.py` writes under a developer's results/ are not the
+    repository's, and a clean clone has none)."""
     return sorted(p for p in ROOT.rglob("*.md")
                   if not any(part.startswith(".") or part.endswith(".egg-info")
-                             for part in p.relative_to(ROOT).parts))
+                             for part in p.relative_to(ROOT).parts) and not _ignored(p))
 
 
 def _named(parts: tuple[str, ...], text: str) -> bool:
