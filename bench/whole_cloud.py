@@ -85,6 +85,10 @@ def main() -> None:
     rows: dict[str, list[dict]] = {v: [] for v in variants}
     for i, name in enumerate(names):
         cloud = io.read_pcpnet_cloud(args.data, name, require_normals=True)
+        if args.strays:
+            far = far_points(cloud.points.astype(np.float64), args.strays,
+                             np.random.default_rng([0, i]))
+            strayed_cloud = np.concatenate([cloud.points, far.astype(np.float32)])
         line = []
         for variant, options in variants.items():
             start = time.perf_counter()
@@ -98,11 +102,8 @@ def main() -> None:
                 "network_share": result.summary["shares"].get("network", 0.0)})
             line.append(f"{variant} {rows[variant][-1]['rmse']:.3f} ({seconds:.0f} s)")
             if args.strays:
-                far = far_points(cloud.points.astype(np.float64), args.strays,
-                                 np.random.default_rng([0, i]))
-                strayed = inference.cloud_normals(
-                    model, np.concatenate([cloud.points, far.astype(np.float32)]), options,
-                    name=name).normals[:len(cloud.points)]
+                strayed = inference.cloud_normals(model, strayed_cloud, options,
+                                                  name=name).normals[:len(cloud.points)]
                 moved = metrics.angle_errors_deg(strayed, result.normals)
                 rows[variant][-1].update({
                     "rmse_strays": metrics.rmse_deg(strayed, cloud.normals),

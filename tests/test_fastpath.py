@@ -9,6 +9,7 @@ import pytest
 from jaxnormals import baselines, predict
 from jaxnormals.errors import InputError
 from jaxnormals.inference import stages
+from jaxnormals.metrics import angle_errors_deg
 
 from .conftest import NO_TIERS, predict_with
 
@@ -125,7 +126,7 @@ def test_the_wide_tier_takes_noisy_flat_points_with_their_wide_pca_normal(tiny_k
     # close to the crease tilts a little), ...
     slope = pts[query, 0] > 0.5
     truth = np.where(slope[:, None], np.array([-1.0, 0, 1]) / np.sqrt(2), np.array([0.0, 0, 1]))
-    error = np.degrees(np.arccos(np.clip(np.abs(np.sum(fast * truth, 1)), 0, 1)))[second]
+    error = angle_errors_deg(fast[second], truth[second])
     assert error.max() < 10 and np.quantile(error, 0.9) < 3
     # ... and the ridge's crease goes to the network
     crease = np.abs(pts[query, 0] - 0.5) < 0.05
@@ -176,8 +177,7 @@ def test_the_wide_tier_tests_at_the_shared_tiers_anchors_and_shares_their_verdic
     # the same points as the test at every point, within a few at the border of the flat
     # part, with nearly the same normals
     assert (taken == exact).mean() > 0.97
-    error = np.degrees(np.arccos(np.clip(np.abs(np.sum(result.normals * wide_pca, 1)), 0,
-                                         1)))[taken & exact]
+    error = angle_errors_deg(result.normals[taken & exact], wide_pca[taken & exact])
     assert np.quantile(error, 0.95) < 1.0 and error.max() < 5.0
     # the shared tier's settings off: the test at every point, exactly
     tested.clear()
