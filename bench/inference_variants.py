@@ -6,6 +6,9 @@ Variants (every normal sign-aligned before a mean):
 - ``ensemble:NAME``: the mean of the model's normal and another model's (``--other``);
 - ``tta``: the mean over the model's own neighbour counts and two others (``--tta-neighbours``,
   each the first scale's count, the second kept at its ratio);
+- ``frames`` (``--frames``): the network averaged over each patch's four right-handed PCA
+  frames (``inference.frame_flips = 4``, `nets.apply_over_frames`; 4x the network), alone
+  and with each gated filter below applied to its normals;
 - ``NAME`` (``--normals NAME=DIR``): normals computed elsewhere, ``DIR/<cloud>.normals`` with
   one row per cloud point (as ``evaluate.py --normals`` reads them), scored at the same points;
 - ``filter kK aA``: the mean of the network's normals at a point and its K nearest cloud
@@ -26,6 +29,7 @@ validationset_whitenoise.txt [--ckpt default] [--other NAME=RUN ...] [--points 1
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
@@ -111,6 +115,18 @@ def cloud_variants(model, others, cloud, args) -> dict[str, np.ndarray]:
                 own, around, np.ones(len(own)), angle)
             out[f"filter k{k} a{angle:g} gated"] = filtering.filter_normals(
                 own, around, large, angle)
+    if args.frames:
+        four = dataclasses.replace(model, config=dataclasses.replace(
+            model.config, inference=dataclasses.replace(model.config.inference,
+                                                        frame_flips=4)))
+        pred4 = run_network(four, cloud.points, needed, name=cloud.name)
+        field4 = pred4.normals[inverse]
+        out["frames"] = field4[:, 0]
+        large4 = filtering.filter_weight(pred4.scale_weights)[inverse[:, 0]]
+        for k in args.filter_neighbours:
+            for angle in args.filter_angles:
+                out[f"frames + filter k{k} a{angle:g} gated"] = filtering.filter_normals(
+                    field4[:, 0], field4[:, 1:k + 1], large4, angle)
     return out
 
 
@@ -127,6 +143,8 @@ def main() -> None:
     p.add_argument("--tta-neighbours", type=int, nargs="*", default=[48, 80])
     p.add_argument("--filter-neighbours", type=int, nargs="+", default=[8, 12])
     p.add_argument("--filter-angles", type=float, nargs="+", default=[15, 25, 40])
+    p.add_argument("--frames", action="store_true",
+                   help="also the network averaged over the four PCA frames (4x its work)")
     p.add_argument("--out", type=Path, default=None, help="write the table as JSON here")
     args = p.parse_args()
     args.normals = [(name, Path(folder)) for name, folder in

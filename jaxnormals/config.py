@@ -182,6 +182,10 @@ class TrainConfig:
     # added to the paper's gate-weighted one: every scale keeps learning where the gate
     # prefers another (0 = the paper's loss).
     scale_loss_weight: float = 0.0
+    # Train on each patch in one of its four right-handed PCA frames (nets.FRAME_FLIPS), drawn
+    # per patch and scale, instead of the eigen-solver's: the network learns all the frames
+    # that a solver's sign choice can give (needs model.pca_frame).
+    frame_flips: bool = False
     # Seed of the parameters, patch order and dropout-free training noise.
     seed: int = 0
     # Single-scale run folders whose subnetworks initialise a multi-scale model, one per scale;
@@ -236,6 +240,10 @@ class InferenceConfig:
     # "bfloat16", or "auto": bfloat16 where the hardware has fast bf16 matmuls (a GPU or TPU,
     # a CPU with AMX or AVX512-BF16), else float32 (inference.prediction.compute_dtype).
     dtype: str = "model"
+    # The network's PCA frames per patch (pca_frame models): 1, the eigen-solver's; 4, the
+    # mean over the four right-handed frames (nets.apply_over_frames: exactly rotation-
+    # equivariant, 4x the network's work).
+    frame_flips: int = 1
     # Query points per chunk of the network stage (bounds memory; does not change the
     # result).
     chunk_size: int = 100_000
@@ -318,10 +326,16 @@ def validate(config: Config) -> Config:
                           f"{t.checkpoint_every_minutes}")
     if t.learning_rate <= 0:
         raise ConfigError(f"train.learning_rate must be > 0, got {t.learning_rate}")
+    if t.frame_flips and not m.pca_frame:
+        raise ConfigError("train.frame_flips needs model.pca_frame = true: it flips the axes "
+                          "of the patches' PCA frames")
     if not t.scale_loss_weight >= 0:
         raise ConfigError(f"train.scale_loss_weight must be >= 0 (0 = off), got "
                           f"{t.scale_loss_weight}")
     validate_inference(config.inference)
+    if config.inference.frame_flips != 1 and not m.pca_frame:
+        raise ConfigError("inference.frame_flips = 4 needs model.pca_frame = true: it averages "
+                          "over the axes' signs of the patches' PCA frames")
     if t.init_from and len(t.init_from) not in (1, len(m.scales)):
         raise ConfigError(
             f"train.init_from names {len(t.init_from)} runs but model.scales has "
@@ -335,6 +349,9 @@ def validate_inference(i: InferenceConfig) -> InferenceConfig:
     ConfigError naming the field. Returns `i`."""
     if i.dtype not in INFERENCE_DTYPES:
         raise ConfigError(f"inference.dtype must be one of {INFERENCE_DTYPES}, got {i.dtype!r}")
+    if i.frame_flips not in (1, 4):
+        raise ConfigError(f"inference.frame_flips must be 1 (the solver's PCA frame) or 4 (the "
+                          f"mean over the four right-handed frames), got {i.frame_flips!r}")
     for field in ("fast_variation", "wide_variation"):
         if not 0 <= getattr(i, field) <= 1 / 3:
             raise ConfigError(f"inference.{field} must be in [0, 1/3], got "

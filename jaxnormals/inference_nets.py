@@ -109,17 +109,19 @@ def check_distinct(distinct_points: Sequence[int] | None,
     return None if all(d == k for d in distinct) else distinct
 
 
-def in_chunks(fn: Callable[[jnp.ndarray], Any], patches: jnp.ndarray, chunk: int | None):
-    """fn(patches), or over chunks of `chunk` patches (zero-padded at the end) in a lax.map."""
-    if chunk is None or chunk >= patches.shape[0]:
-        return fn(patches)
+def in_chunks(fn: Callable[..., Any], chunk: int | None, *arrays: jnp.ndarray):
+    """fn(*arrays), or over chunks of `chunk` rows of them (zero-padded at the end) in a
+    lax.map."""
+    if chunk is None or chunk >= arrays[0].shape[0]:
+        return fn(*arrays)
     if chunk < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk}")
-    return pooling.chunked(fn, int(chunk), patches)
+    return pooling.chunked(fn, int(chunk), *arrays)
 
 
 def apply_distinct(variables: Variables, patches: jnp.ndarray, config: ModelConfig,
-                   distinct: tuple[int, ...], chunk_size: int | None):
+                   distinct: tuple[int, ...], chunk_size: int | None,
+                   frame_signs: jnp.ndarray):
     """Inference with subnetwork s on the first distinct[s] points of its (B, S, K, 3)
     patches: the stacked parameters are sliced per scale (the vmap of
     `nets.NormalEstimator` needs one K). Returns `nets.apply`'s ((B, 3) normals, extras)."""
@@ -136,32 +138,37 @@ def apply_distinct(variables: Variables, patches: jnp.ndarray, config: ModelConf
         return {name: tree["gate"] for name, tree in (("params", params), ("batch_stats", stats))
                 if "gate" in tree}
 
-    def run(x: jnp.ndarray):
+    def run(x: jnp.ndarray, signs: jnp.ndarray):
         outs = []
         for s, d in enumerate(distinct):
-            out = nets.SingleScaleNet(config).apply(scale_variables(s), x[:, s, :d], False)
+            out = nets.SingleScaleNet(config).apply(scale_variables(s), x[:, s, :d], False,
+                                                    signs[:, s])
             out["point_logits"] = jnp.tile(out["point_logits"], (1, k // d))
             outs.append(out)
         out = {name: jnp.stack([o[name] for o in outs], axis=1) for name in outs[0]}
         return nets.select_scale(
             out, config, lambda g: nets.ScaleGate(config).apply(gate_variables(), g, False))
 
-    normal, extras = in_chunks(run, patches, chunk_size)
+    normal, extras = in_chunks(run, chunk_size, patches, frame_signs)
     chex.assert_shape(normal, (patches.shape[0], 3))
     return normal, extras
 
 
 def apply_inference(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
                     chunk_size: int | None = None,
-                    distinct_points: Sequence[int] | None = None):
+                    distinct_points: Sequence[int] | None = None,
+                    frame_signs: jnp.ndarray | None = None):
     """`nets.apply` in inference mode (see there for the arguments): the model on every
     patch point, or each subnetwork on its distinct points; in chunks when asked."""
     from jaxnormals import nets  # nets imports this module
 
+    if frame_signs is None:
+        frame_signs = jnp.ones(patches.shape[:2] + (3,), jnp.float32)
     distinct = check_distinct(distinct_points, config)
     if distinct is not None:
-        return apply_distinct(variables, patches, config, distinct, chunk_size)
+        return apply_distinct(variables, patches, config, distinct, chunk_size, frame_signs)
     model = nets.build(config)
-    normal, extras = in_chunks(lambda x: model.apply(variables, x, False), patches, chunk_size)
+    normal, extras = in_chunks(lambda x, f: model.apply(variables, x, False, f), chunk_size,
+                               patches, frame_signs)
     chex.assert_shape(normal, (patches.shape[0], 3))
     return normal, extras

@@ -36,6 +36,12 @@ from jaxnormals.precision import bf16_dot_general
 
 Variables = dict[str, Any]
 
+# The four sign flips of a right-handed frame's axes that keep it right-handed (the Klein
+# four-group): the frames of one patch that a solver's choice of eigenvector signs can give.
+# `frame_signs` rows drawn from these, in training (`train.frame_flips`) or averaged over at
+# inference (`inference.frame_flips`).
+FRAME_FLIPS = np.array([[1, 1, 1], [-1, -1, 1], [-1, 1, -1], [1, -1, -1]], np.float32)
+
 
 def _dtype(config: ModelConfig):
     return jnp.bfloat16 if config.dtype == "bfloat16" else jnp.float32
@@ -258,15 +264,22 @@ class SingleScaleNet(nn.Module):
     Returns a dict: ``normal`` (B, 3) unit normal in the input frame, ``point_logits``
     (B, K) main-plane logits (zeros without the classifier), ``rotation`` (B, 3, 3),
     ``global_feature`` (B, C).
+
+    `frame_signs` (B, 3) of +-1 multiplies the PCA frame's axes (column i by
+    ``frame_signs[:, i]``): an eigenvector's sign is the solver's arbitrary choice, so each
+    of these frames is as valid (see `FRAME_FLIPS`); None keeps the solver's frame.
     """
 
     config: ModelConfig
 
     @nn.compact
-    def __call__(self, patches: jnp.ndarray, train: bool) -> dict[str, jnp.ndarray]:
+    def __call__(self, patches: jnp.ndarray, train: bool,
+                 frame_signs: jnp.ndarray | None = None) -> dict[str, jnp.ndarray]:
         c, dtype = self.config, _dtype(self.config)
         if c.pca_frame:
             frame = pca_frame(patches)
+            if frame_signs is not None:
+                frame = frame * frame_signs[:, None, :].astype(frame.dtype)
             patches = jnp.einsum("bki,bij->bkj", patches, frame)
         rotation = QuaternionTransformer(c, name="stn")(patches, train)
         canonical = jnp.einsum("bki,bij->bkj", patches, rotation)
@@ -341,12 +354,15 @@ class NormalEstimator(nn.Module):
     config: ModelConfig
 
     @nn.compact
-    def __call__(self, patches: jnp.ndarray, train: bool = False):
+    def __call__(self, patches: jnp.ndarray, train: bool = False,
+                 frame_signs: jnp.ndarray | None = None):
         c = self.config
-        subnets = nn.vmap(SingleScaleNet, in_axes=(1, None), out_axes=1,
+        if frame_signs is None:
+            frame_signs = jnp.ones(patches.shape[:2] + (3,), jnp.float32)
+        subnets = nn.vmap(SingleScaleNet, in_axes=(1, None, 1), out_axes=1,
                           variable_axes={"params": 0, "batch_stats": 0},
                           split_rngs={"params": True})
-        out = subnets(c, name="scales")(patches, train)
+        out = subnets(c, name="scales")(patches, train, frame_signs)
         return select_scale(out, c, lambda g: ScaleGate(c, name="gate")(g, train))
 
 
@@ -394,8 +410,12 @@ def init(rng: jax.Array, config: ModelConfig) -> Variables:
 
 def apply(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
           train: bool = False, chunk_size: int | None = None,
-          distinct_points: Sequence[int] | None = None):
+          distinct_points: Sequence[int] | None = None,
+          frame_signs: jnp.ndarray | None = None):
     """Runs the model: (B, S, K, 3) patches -> ((B, 3) unit normals, extras dict).
+
+    `frame_signs` (B, S, 3) of +-1 (for a model with ``pca_frame``): each patch's PCA axes
+    multiplied by them before the network (`SingleScaleNet`); None: the solver's frames.
 
     Pure and jit/vmap-compatible. In train mode BatchNorm uses batch statistics and the
     updated running statistics are returned as ``extras["batch_stats"]``.
@@ -415,18 +435,56 @@ def apply(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
     points, chunks: the model's function computed faster).
     """
     check_patches(patches, config)
+    if frame_signs is not None:
+        chex.assert_shape(frame_signs, patches.shape[:2] + (3,))
     if not train:
         return inference_nets.apply_inference(variables, patches, config=config,
                                               chunk_size=chunk_size,
-                                              distinct_points=distinct_points)
+                                              distinct_points=distinct_points,
+                                              frame_signs=frame_signs)
     if inference_nets.check_distinct(distinct_points, config) is not None:
         raise ValueError("distinct_points is for inference")
     if chunk_size is not None:
         raise ValueError("chunk_size is for inference: BatchNorm's batch statistics in "
                          "train mode need the whole batch at once")
-    (normal, extras), updates = build(config).apply(variables, patches, True,
+    (normal, extras), updates = build(config).apply(variables, patches, True, frame_signs,
                                                     mutable=["batch_stats"])
     extras = dict(extras, batch_stats=updates["batch_stats"])
+    chex.assert_shape(normal, (patches.shape[0], 3))
+    return normal, extras
+
+
+def apply_over_frames(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
+                      chunk_size: int | None = None,
+                      distinct_points: Sequence[int] | None = None):
+    """The inference model averaged over the four right-handed PCA frames of each patch
+    (`FRAME_FLIPS`; a model with ``pca_frame``): (B, S, K, 3) -> ((B, 3) normals, extras).
+
+    Each frame's normal (the scale its gate picks) is sign-aligned with the first frame's
+    and the mean taken; ``scale_weights`` are the frames' mean, ``selected_scale`` their
+    argmax, ``point_logits`` the frames' mean. Whatever signs the eigen-solver gives, the
+    four frames are the same set, so the result is exactly equivariant to rotating a patch
+    (up to float rounding; the solver's single frame is so only up to its sign choice), for
+    four times the network.
+    """
+    if not config.pca_frame:
+        raise InputError("averaging over frames needs a model with pca_frame = true")
+    normals, weights, logits = [], [], []
+    for flip in FRAME_FLIPS:
+        signs = jnp.broadcast_to(jnp.asarray(flip), patches.shape[:2] + (3,))
+        normal, extras = apply(variables, patches, config=config, chunk_size=chunk_size,
+                               distinct_points=distinct_points, frame_signs=signs)
+        if normals:
+            normal = jnp.where(jnp.sum(normal * normals[0], -1, keepdims=True) < 0,
+                               -normal, normal)
+        normals.append(normal)
+        weights.append(extras["scale_weights"])
+        logits.append(extras["point_logits"])
+    weight = jnp.mean(jnp.stack(weights), axis=0)
+    extras = {"scale_weights": weight,
+              "selected_scale": jnp.argmax(weight, axis=-1).astype(jnp.int32),
+              "point_logits": jnp.mean(jnp.stack(logits), axis=0)}
+    normal = normalize(jnp.sum(jnp.stack(normals), axis=0))
     chex.assert_shape(normal, (patches.shape[0], 3))
     return normal, extras
 

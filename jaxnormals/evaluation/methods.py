@@ -332,6 +332,8 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         # earlier stage, which predicted the neighbours of a sparse query, do not match).
         fp["filter"] = [int(settings.filter_neighbours), float(settings.filter_angle),
                         "complete"]
+    if settings.frame_flips != 1:  # absent for 1, so that earlier results stay valid
+        fp["frame_flips"] = int(settings.frame_flips)
     return Method(name=name, predict=predict, fingerprint=fp,
                   scales=tuple(float(s) for s in mc.scales) if len(mc.scales) > 1 else None,
                   plane_classifier=mc.plane_classifier,

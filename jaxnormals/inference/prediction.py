@@ -114,14 +114,17 @@ def inference_chunk(model_config) -> int | None:
 
 
 @functools.lru_cache(maxsize=16)
-def _forward(model_config, with_logits: bool, distinct_points: tuple[int, ...]):
+def _forward(model_config, with_logits: bool, distinct_points: tuple[int, ...],
+             frame_flips: int = 1):
     """One compiled network per (model config, logits wanted, the patches' distinct point
-    counts, `PatchSampler.distinct_points`): patches -> Prediction."""
+    counts, `PatchSampler.distinct_points`, ``inference.frame_flips``): patches ->
+    Prediction."""
     chunk = inference_chunk(model_config)
+    network = nets.apply_over_frames if frame_flips == 4 else nets.apply
 
     def run(variables, patches) -> Prediction:
-        normals, extras = nets.apply(variables, patches, config=model_config, chunk_size=chunk,
-                                     distinct_points=distinct_points)
+        normals, extras = network(variables, patches, config=model_config, chunk_size=chunk,
+                                  distinct_points=distinct_points)
         return Prediction(normals=normals, scale_weights=extras["scale_weights"],
                           selected_scale=extras["selected_scale"],
                           point_logits=extras["point_logits"] if with_logits else None)
@@ -199,8 +202,8 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
                 seed: int = 0, keep_patches: bool = False, progress: bool | tqdm = False,
                 name: str | None = None, block_start: int = 0,
                 sampler: PatchSampler | None = None,
-                devices: Sequence[jax.Device] | None = None, dtype: str | None = None
-                ) -> Prediction:
+                devices: Sequence[jax.Device] | None = None, dtype: str | None = None,
+                frame_flips: int | None = None) -> Prediction:
     """Predicts normals at `query_indices` of a cloud (all points when None).
 
     The one network loop of the package: patches are cut block by block (see
@@ -229,6 +232,9 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
         `batch_size` is rounded up to a multiple of their number.
       dtype: the network's compute dtype (see `compute_dtype`), or None for the model's
         ``inference.dtype``.
+      frame_flips: 1 (each patch in its solver's PCA frame) or 4 (the mean over its four
+        right-handed frames, `nets.apply_over_frames`: 4x the work), or None for the
+        model's ``inference.frame_flips``.
     Returns:
       a `Prediction` of NumPy arrays.
     Raises:
@@ -250,7 +256,11 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
     n = sampler.num_cloud_points
     query = np.arange(n) if query_indices is None else check_indices(
         query_indices, n, what="query_indices", allow_empty=False, name=name)
-    forward = _forward(mc, with_plane, sampler.distinct_points)
+    frame_flips = model.config.inference.frame_flips if frame_flips is None else frame_flips
+    if frame_flips not in (1, 4) or (frame_flips == 4 and not mc.pca_frame):
+        raise InputError(f"frame_flips must be 1, or 4 for a model with PCA frames "
+                         f"(pca_frame = {mc.pca_frame}), got {frame_flips!r}", path=name)
+    forward = _forward(mc, with_plane, sampler.distinct_points, frame_flips)
     rows, replicated = _placement(jax.local_devices() if devices is None else devices)
     if rows is not None:
         batch_size = -(-batch_size // rows.mesh.size) * rows.mesh.size

@@ -89,9 +89,16 @@ def train_step_fn(config: Config, *, total_steps: int = 1):
     t = config.train
 
     def step(state: TrainState, batch: PatchBatch):
+        frame_signs = None
+        if t.frame_flips:  # a function of the seed and step alone, so a resumed run repeats it
+            key = jax.random.fold_in(jax.random.key(t.seed), state.step)
+            which = jax.random.randint(key, batch.patches.shape[:2], 0, len(nets.FRAME_FLIPS))
+            frame_signs = jnp.asarray(nets.FRAME_FLIPS)[which]
+
         def loss_fn(params):
             _, extras = nets.apply({"params": params, "batch_stats": state.batch_stats},
-                                   batch.patches, config=config.model, train=True)
+                                   batch.patches, config=config.model, train=True,
+                                   frame_signs=frame_signs)
             loss, stats = multitask_loss(extras, batch, normal_kind=t.normal_loss,
                                          plane_weight=t.plane_loss_weight,
                                          scale_weight=t.scale_loss_weight)

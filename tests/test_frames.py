@@ -1,0 +1,168 @@
+"""The PCA frame's sign choice: flipped frames in the network, their mean at inference
+(`nets.apply_over_frames`, ``inference.frame_flips``) and in training (``train.frame_flips``)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnormals import config as config_lib
+from jaxnormals import nets, training
+from jaxnormals.errors import ConfigError
+from jaxnormals.inference import Model, run_network
+from jaxnormals.sampling import PatchBatch
+from tests.conftest import tiny_model_config
+
+CONFIG = tiny_model_config(scales=(0.02, 0.04), pca_frame=True)
+
+
+def perturbed_variables(config, seed=0, scale=0.3):
+    """A model's variables with noise on every parameter: at init the transformer is the
+    identity and the head gives the PCA normal, which no frame changes."""
+    variables = nets.init(jax.random.key(seed), config)
+    leaves, tree = jax.tree.flatten(variables["params"])
+    keys = jax.random.split(jax.random.key(seed + 1), len(leaves))
+    noisy = [x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)]
+    return dict(variables, params=jax.tree.unflatten(tree, noisy))
+
+
+def blob_patches(rng, batch, config):
+    """(B, S, K, 3) anisotropic point blobs (axis spreads 0.5, 0.25, 0.06) in random
+    orientations: PCA frames well defined up to the axes' signs."""
+    raw = rng.normal(size=(batch, config.num_scales, config.num_points, 3)) * [0.5, 0.25, 0.06]
+    rotations = np.linalg.qr(rng.normal(size=(batch, 3, 3)))[0]
+    return np.einsum("bskj,bij->bski", raw, rotations).astype(np.float32)
+
+
+def random_rotation(rng):
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return (q if np.linalg.det(q) > 0 else -q).astype(np.float32)
+
+
+def angles_deg(a, b):
+    """Unoriented angles between rows (atan2 of |cross| and |dot|: exact near 0)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    cross = np.linalg.norm(np.cross(a, b), axis=-1)
+    return np.degrees(np.arctan2(cross, np.abs(np.sum(a * b, axis=-1))))
+
+
+def test_frame_flips_are_the_right_handed_sign_group():
+    flips = nets.FRAME_FLIPS
+    assert len({tuple(f) for f in flips}) == 4
+    np.testing.assert_array_equal(np.prod(flips, axis=1), 1.0)  # determinant +1
+    products = {tuple(a * b) for a in flips for b in flips}
+    assert products == {tuple(f) for f in flips}  # closed: any frame's four are the same set
+
+
+@pytest.mark.parametrize("train", [False, True])
+def test_frame_signs_of_ones_are_the_solvers_frame(train):
+    variables = perturbed_variables(CONFIG)
+    patches = jnp.asarray(blob_patches(np.random.default_rng(0), 8, CONFIG))
+    ones = jnp.ones((8, 2, 3), jnp.float32)
+    plain, _ = nets.apply(variables, patches, config=CONFIG, train=train)
+    signed, _ = nets.apply(variables, patches, config=CONFIG, train=train, frame_signs=ones)
+    np.testing.assert_array_equal(plain, signed)
+    flipped, _ = nets.apply(variables, patches, config=CONFIG, train=train,
+                            frame_signs=-ones.at[..., 2].set(1.0))
+    assert np.max(angles_deg(plain, flipped)) > 1.0  # a flipped frame is another input
+
+
+def test_mean_over_frames_is_rotation_equivariant():
+    """Rotating a patch changes the solver's frame by some sign flip: the single frame's
+    normal moves with it, the mean over the four frames does not."""
+    rng = np.random.default_rng(1)
+    variables = perturbed_variables(CONFIG)
+    patches = blob_patches(rng, 32, CONFIG)
+    rotation = random_rotation(rng)
+    rotated = jnp.asarray(patches @ rotation)
+    averaged = jax.jit(lambda p: nets.apply_over_frames(variables, p, config=CONFIG))
+    single = jax.jit(lambda p: nets.apply(variables, p, config=CONFIG))
+    n, extras = averaged(jnp.asarray(patches))
+    n_rot, extras_rot = averaged(rotated)
+    assert np.max(angles_deg(np.asarray(n) @ rotation, n_rot)) < 0.01
+    np.testing.assert_allclose(extras["scale_weights"], extras_rot["scale_weights"], atol=1e-4)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-5)
+    s, _ = single(jnp.asarray(patches))
+    s_rot, _ = single(rotated)
+    assert np.max(angles_deg(np.asarray(s) @ rotation, s_rot)) > 1.0
+
+
+def test_mean_over_frames_on_distinct_points_equals_tiled_patches():
+    config = dataclasses.replace(CONFIG, num_points=32)
+    variables = perturbed_variables(config)
+    rng = np.random.default_rng(2)
+    small = blob_patches(rng, 6, dataclasses.replace(config, num_points=8))[:, :1]
+    large = blob_patches(rng, 6, config)[:, 1:]
+    patches = jnp.asarray(np.concatenate([np.tile(small, (1, 1, 4, 1)), large], axis=1))
+    full, e_full = nets.apply_over_frames(variables, patches, config=config)
+    fast, e_fast = nets.apply_over_frames(variables, patches, config=config,
+                                          distinct_points=(8, 32))
+    assert np.max(angles_deg(full, fast)) < 0.01
+    np.testing.assert_allclose(e_full["scale_weights"], e_fast["scale_weights"], atol=1e-5)
+
+
+def test_run_network_with_four_frames_is_the_mean_over_frames():
+    config = dataclasses.replace(config_lib.Config(), model=CONFIG)
+    variables = perturbed_variables(CONFIG)
+    four = dataclasses.replace(config, inference=dataclasses.replace(config.inference,
+                                                                     frame_flips=4))
+    rng = np.random.default_rng(3)
+    points = (rng.normal(size=(600, 3)) * [1.0, 0.6, 0.05]).astype(np.float32)
+    one_model, four_model = Model(config, variables), Model(four, variables)
+    pred = run_network(four_model, points, np.arange(20), keep_patches=True)
+    expected, extras = nets.apply_over_frames(variables, jnp.asarray(pred.patches), config=CONFIG)
+    assert np.max(angles_deg(pred.normals, expected)) < 0.01
+    np.testing.assert_allclose(pred.scale_weights, extras["scale_weights"], atol=1e-5)
+    plain = run_network(one_model, points, np.arange(20)).normals
+    assert np.max(angles_deg(plain, pred.normals)) > 0.5
+
+
+def test_frame_flips_need_a_pca_frame_model():
+    base = config_lib.Config(model=tiny_model_config(pca_frame=False))
+    with pytest.raises(ConfigError, match="train.frame_flips needs model.pca_frame"):
+        config_lib.validate(dataclasses.replace(
+            base, train=dataclasses.replace(base.train, frame_flips=True)))
+    with pytest.raises(ConfigError, match="inference.frame_flips = 4 needs model.pca_frame"):
+        config_lib.validate(dataclasses.replace(
+            base, inference=dataclasses.replace(base.inference, frame_flips=4)))
+    with pytest.raises(ConfigError, match="inference.frame_flips must be 1"):
+        config_lib.validate_inference(dataclasses.replace(base.inference, frame_flips=2))
+
+
+def test_training_on_flipped_frames_is_a_function_of_seed_and_step():
+    config = config_lib.Config(model=CONFIG)
+    flips = dataclasses.replace(config, train=dataclasses.replace(config.train,
+                                                                  frame_flips=True))
+    rng = np.random.default_rng(4)
+    batch = PatchBatch(patches=jnp.asarray(blob_patches(rng, 16, CONFIG)),
+                       normals=jnp.asarray(np.tile([[0.0, 0.6, 0.8]], (16, 1)), jnp.float32),
+                       plane_labels=jnp.asarray(rng.random((16, 2, 64)) < 0.5, jnp.float32))
+    variables = perturbed_variables(CONFIG)
+
+    def loss_after_one_step(cfg):
+        state = training.create_train_state(cfg, jax.random.key(0), variables=variables)
+        _, metrics = jax.jit(training.train_step_fn(cfg))(state, batch)
+        return float(metrics["loss"])
+
+    assert loss_after_one_step(flips) == loss_after_one_step(flips)
+    assert loss_after_one_step(flips) != loss_after_one_step(config)
+
+
+def test_the_prediction_pipeline_reads_frame_flips_from_its_settings():
+    """`estimate_normals(settings=["inference.frame_flips=4"])` runs the four frames at the
+    network's points (the stage passes the resolved setting, not the model's)."""
+    from jaxnormals.predict import estimate_normals
+
+    config = dataclasses.replace(config_lib.Config(), model=CONFIG)
+    model = Model(config, perturbed_variables(CONFIG))
+    rng = np.random.default_rng(5)
+    points = (rng.normal(size=(400, 3)) * [1.0, 0.6, 0.05]).astype(np.float32)
+    four = estimate_normals(points, model=model, preset="exact",
+                            settings=["inference.frame_flips=4"])
+    one = estimate_normals(points, model=model, preset="exact")
+    expected = run_network(model, points, frame_flips=4).normals
+    assert np.max(angles_deg(four, expected)) < 0.01
+    assert np.max(angles_deg(one, expected)) > 0.5
