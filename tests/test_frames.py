@@ -166,3 +166,13 @@ def test_the_prediction_pipeline_reads_frame_flips_from_its_settings():
     expected = run_network(model, points, frame_flips=4).normals
     assert np.max(angles_deg(four, expected)) < 0.01
     assert np.max(angles_deg(one, expected)) > 0.5
+
+
+def test_run_network_refuses_four_frames_without_pca_frames(tiny):
+    from jaxnormals.errors import InputError
+
+    points = np.random.default_rng(6).normal(size=(200, 3)).astype(np.float32)
+    with pytest.raises(InputError, match="frame_flips must be 1, or 4 for a model with PCA"):
+        run_network(tiny, points, np.arange(5), frame_flips=4, name="cloud.xyz")
+    with pytest.raises(InputError, match="got 2"):
+        run_network(tiny, points, np.arange(5), frame_flips=2)
