@@ -29,7 +29,6 @@ validationset_whitenoise.txt [--ckpt default] [--other NAME=RUN ...] [--points 1
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import re
 import sys
@@ -116,10 +115,7 @@ def cloud_variants(model, others, cloud, args) -> dict[str, np.ndarray]:
             out[f"filter k{k} a{angle:g} gated"] = filtering.filter_normals(
                 own, around, large, angle)
     if args.frames:
-        four = dataclasses.replace(model, config=dataclasses.replace(
-            model.config, inference=dataclasses.replace(model.config.inference,
-                                                        frame_flips=4)))
-        pred4 = run_network(four, cloud.points, needed, name=cloud.name)
+        pred4 = run_network(model, cloud.points, needed, name=cloud.name, frame_flips=4)
         field4 = pred4.normals[inverse]
         out["frames"] = field4[:, 0]
         large4 = filtering.filter_weight(pred4.scale_weights)[inverse[:, 0]]
