@@ -8,7 +8,9 @@ Variants (every normal sign-aligned before a mean):
   each the first scale's count, the second kept at its ratio);
 - ``frames`` (``--frames``): the network averaged over each patch's four right-handed PCA
   frames (``inference.frame_flips = 4``, `nets.apply_over_frames`; 4x the network), alone
-  and with each gated filter below applied to its normals;
+  and with each gated filter below applied to its normals; ``frames, first scale``
+  (``--first-scale-frames``): the first scale alone in the four frames
+  (``inference.frame_scales = 0``; about 1.5x the network), alone and filtered likewise;
 - ``NAME`` (``--normals NAME=DIR``): normals computed elsewhere, ``DIR/<cloud>.normals`` with
   one row per cloud point (as ``evaluate.py --normals`` reads them), scored at the same points;
 - ``filter kK aA``: the mean of the network's normals at a point and its K nearest cloud
@@ -114,14 +116,18 @@ def cloud_variants(model, others, cloud, args) -> dict[str, np.ndarray]:
                 own, around, np.ones(len(own)), angle)
             out[f"filter k{k} a{angle:g} gated"] = filtering.filter_normals(
                 own, around, large, angle)
-    if args.frames:
-        pred4 = run_network(model, cloud.points, needed, name=cloud.name, frame_flips=4)
+    frame_variants = {"frames": ()} if args.frames else {}
+    if args.first_scale_frames:
+        frame_variants["frames, first scale"] = (0,)
+    for label, scales in frame_variants.items():
+        pred4 = run_network(model, cloud.points, needed, name=cloud.name, frame_flips=4,
+                            frame_scales=scales)
         field4 = pred4.normals[inverse]
-        out["frames"] = field4[:, 0]
+        out[label] = field4[:, 0]
         large4 = filtering.filter_weight(pred4.scale_weights)[inverse[:, 0]]
         for k in args.filter_neighbours:
             for angle in args.filter_angles:
-                out[f"frames + filter k{k} a{angle:g} gated"] = filtering.filter_normals(
+                out[f"{label} + filter k{k} a{angle:g} gated"] = filtering.filter_normals(
                     field4[:, 0], field4[:, 1:k + 1], large4, angle)
     return out
 
@@ -141,6 +147,8 @@ def main() -> None:
     p.add_argument("--filter-angles", type=float, nargs="+", default=[15, 25, 40])
     p.add_argument("--frames", action="store_true",
                    help="also the network averaged over the four PCA frames (4x its work)")
+    p.add_argument("--first-scale-frames", action="store_true",
+                   help="also the first scale alone averaged over the four PCA frames")
     p.add_argument("--out", type=Path, default=None, help="write the table as JSON here")
     args = p.parse_args()
     args.normals = [(name, Path(folder)) for name, folder in

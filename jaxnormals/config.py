@@ -244,6 +244,10 @@ class InferenceConfig:
     # mean over the four right-handed frames (nets.apply_over_frames: exactly rotation-
     # equivariant, 4x the network's work).
     frame_flips: int = 1
+    # The scales (0-based) that frame_flips = 4 applies to; () = all. The others run once,
+    # in the solver's frame: (0,) on a knn model puts the small scale (64 of 256 distinct
+    # points) in four frames for about 1.6x the network's work instead of 4x.
+    frame_scales: tuple[int, ...] = ()
     # Query points per chunk of the network stage (bounds memory; does not change the
     # result).
     chunk_size: int = 100_000
@@ -336,6 +340,9 @@ def validate(config: Config) -> Config:
     if config.inference.frame_flips != 1 and not m.pca_frame:
         raise ConfigError("inference.frame_flips = 4 needs model.pca_frame = true: it averages "
                           "over the axes' signs of the patches' PCA frames")
+    if any(not 0 <= s < len(m.scales) for s in config.inference.frame_scales):
+        raise ConfigError(f"inference.frame_scales must name scales in 0..{len(m.scales) - 1}, "
+                          f"got {config.inference.frame_scales}")
     if t.init_from and len(t.init_from) not in (1, len(m.scales)):
         raise ConfigError(
             f"train.init_from names {len(t.init_from)} runs but model.scales has "
@@ -352,6 +359,11 @@ def validate_inference(i: InferenceConfig) -> InferenceConfig:
     if i.frame_flips not in (1, 4):
         raise ConfigError(f"inference.frame_flips must be 1 (the solver's PCA frame) or 4 (the "
                           f"mean over the four right-handed frames), got {i.frame_flips!r}")
+    if i.frame_scales and i.frame_flips == 1:
+        raise ConfigError(f"inference.frame_scales = {i.frame_scales} needs "
+                          f"inference.frame_flips = 4: it names the scales put in four frames")
+    if len(set(i.frame_scales)) != len(i.frame_scales):
+        raise ConfigError(f"inference.frame_scales names a scale twice: {i.frame_scales}")
     for field in ("fast_variation", "wide_variation"):
         if not 0 <= getattr(i, field) <= 1 / 3:
             raise ConfigError(f"inference.{field} must be in [0, 1/3], got "

@@ -26,9 +26,10 @@ import jax.numpy as jnp
 
 from jaxnormals import pooling
 from jaxnormals.config import ModelConfig
+from jaxnormals.geometry import normalize
 from jaxnormals.precision import rounded_dot
 
-__all__ = ["apply_distinct", "apply_inference", "check_distinct", "folded_affine",
+__all__ = ["apply_distinct", "apply_in_frames", "apply_inference", "check_distinct", "folded_affine",
            "folded_classifier_input", "folded_dense_bn", "folded_pooled_dense_bn", "in_chunks"]
 
 # flax.linen.BatchNorm's default epsilon, which the folded maps reproduce.
@@ -119,37 +120,106 @@ def in_chunks(fn: Callable[..., Any], chunk: int | None, *arrays: jnp.ndarray):
     return pooling.chunked(fn, int(chunk), *arrays)
 
 
-def apply_distinct(variables: Variables, patches: jnp.ndarray, config: ModelConfig,
-                   distinct: tuple[int, ...], chunk_size: int | None,
-                   frame_signs: jnp.ndarray):
-    """Inference with subnetwork s on the first distinct[s] points of its (B, S, K, 3)
-    patches: the stacked parameters are sliced per scale (the vmap of
-    `nets.NormalEstimator` needs one K). Returns `nets.apply`'s ((B, 3) normals, extras)."""
+def _subnetworks(variables: Variables, config: ModelConfig):
+    """(scale_net, gate) for the stacked variables of `nets.NormalEstimator`, in inference:
+    scale_net(s, x, signs) is subnetwork s on (B, D, 3) points with (B, 3) frame signs (its
+    `nets.SingleScaleNet` outputs), gate(g) the (B, S) logits of (B, S * F) global features.
+    The stacked parameters are sliced per scale: the vmap of the module needs one K."""
     from jaxnormals import nets  # nets imports this module
 
-    k = config.num_points
     params, stats = variables["params"], variables.get("batch_stats", {})
 
     def scale_variables(s: int) -> Variables:
         return {name: jax.tree.map(lambda x: x[s], tree["scales"])
                 for name, tree in (("params", params), ("batch_stats", stats)) if "scales" in tree}
 
-    def gate_variables() -> Variables:
-        return {name: tree["gate"] for name, tree in (("params", params), ("batch_stats", stats))
-                if "gate" in tree}
+    gate_variables = {name: tree["gate"] for name, tree in (("params", params),
+                                                            ("batch_stats", stats))
+                      if "gate" in tree}
+
+    def scale_net(s: int, x: jnp.ndarray, signs: jnp.ndarray) -> dict[str, jnp.ndarray]:
+        return nets.SingleScaleNet(config).apply(scale_variables(s), x, False, signs)
+
+    def gate(global_feats: jnp.ndarray) -> jnp.ndarray:
+        return nets.ScaleGate(config).apply(gate_variables, global_feats, False)
+
+    return scale_net, gate
+
+
+def _on_distinct(scale_net, s: int, x: jnp.ndarray, d: int, k: int,
+                 signs: jnp.ndarray) -> dict[str, jnp.ndarray]:
+    """Subnetwork s on the first d of the (B, K, 3) points x, its point logits tiled to K."""
+    out = scale_net(s, x[:, :d], signs)
+    out["point_logits"] = jnp.tile(out["point_logits"], (1, k // d))
+    return out
+
+
+def _stacked(outs: Sequence[dict[str, jnp.ndarray]]) -> dict[str, jnp.ndarray]:
+    return {name: jnp.stack([o[name] for o in outs], axis=1) for name in outs[0]}
+
+
+def apply_distinct(variables: Variables, patches: jnp.ndarray, config: ModelConfig,
+                   distinct: tuple[int, ...], chunk_size: int | None,
+                   frame_signs: jnp.ndarray):
+    """Inference with subnetwork s on the first distinct[s] points of its (B, S, K, 3)
+    patches. Returns `nets.apply`'s ((B, 3) normals, extras)."""
+    from jaxnormals import nets  # nets imports this module
+
+    scale_net, gate = _subnetworks(variables, config)
+    k = config.num_points
 
     def run(x: jnp.ndarray, signs: jnp.ndarray):
-        outs = []
-        for s, d in enumerate(distinct):
-            out = nets.SingleScaleNet(config).apply(scale_variables(s), x[:, s, :d], False,
-                                                    signs[:, s])
-            out["point_logits"] = jnp.tile(out["point_logits"], (1, k // d))
-            outs.append(out)
-        out = {name: jnp.stack([o[name] for o in outs], axis=1) for name in outs[0]}
-        return nets.select_scale(
-            out, config, lambda g: nets.ScaleGate(config).apply(gate_variables(), g, False))
+        outs = [_on_distinct(scale_net, s, x[:, s], d, k, signs[:, s])
+                for s, d in enumerate(distinct)]
+        return nets.select_scale(_stacked(outs), config, gate)
 
     normal, extras = in_chunks(run, chunk_size, patches, frame_signs)
+    chex.assert_shape(normal, (patches.shape[0], 3))
+    return normal, extras
+
+
+def apply_in_frames(variables: Variables, patches: jnp.ndarray, config: ModelConfig,
+                    distinct: tuple[int, ...] | None, chunk_size: int | None,
+                    frames_per_scale: tuple[int, ...]):
+    """Inference averaged over PCA frames scale by scale (`nets.apply_over_frames`).
+
+    Subnetwork s runs in the first frames_per_scale[s] of `nets.FRAME_FLIPS` (1: the
+    solver's frame alone; 4: all four), on its distinct[s] points (all K when None). Frame
+    f's normal is the one the gate picks from the scales' features in frame f (a scale with
+    one frame: its solver's frame); the normals are sign-aligned with frame 0's and
+    averaged, as are the gate's weights and the point logits. Returns ((B, 3) normals,
+    extras with ``scale_weights`` (B, S), ``selected_scale`` (B,), ``point_logits``
+    (B, S, K)).
+    """
+    from jaxnormals import nets  # nets imports this module
+
+    scale_net, gate = _subnetworks(variables, config)
+    k = config.num_points
+    distinct = (k,) * config.num_scales if distinct is None else distinct
+    flips = jnp.asarray(nets.FRAME_FLIPS)
+
+    def run(x: jnp.ndarray):
+        per_scale = [[_on_distinct(scale_net, s, x[:, s], d, k,
+                                   jnp.broadcast_to(flips[f], (x.shape[0], 3)))
+                      for f in range(frames_per_scale[s])]
+                     for s, d in enumerate(distinct)]
+        normals, weights, logits = [], [], []
+        for f in range(max(frames_per_scale)):
+            out = _stacked([frames[min(f, len(frames) - 1)] for frames in per_scale])
+            normal, extras = nets.select_scale(out, config, gate)
+            if normals:
+                normal = jnp.where(jnp.sum(normal * normals[0], -1, keepdims=True) < 0,
+                                   -normal, normal)
+            normals.append(normal)
+            weights.append(extras["scale_weights"])
+            logits.append(extras["point_logits"])
+        weight = jnp.mean(jnp.stack(weights), axis=0)
+        return normalize(jnp.sum(jnp.stack(normals), axis=0)), {
+            "scale_weights": weight,
+            "selected_scale": jnp.argmax(weight, axis=-1).astype(jnp.int32),
+            "point_logits": jnp.mean(jnp.stack(logits), axis=0)}
+
+    normal, extras = in_chunks(run, chunk_size, patches)
     chex.assert_shape(normal, (patches.shape[0], 3))
     return normal, extras
 

@@ -456,7 +456,8 @@ def apply(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
 
 def apply_over_frames(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
                       chunk_size: int | None = None,
-                      distinct_points: Sequence[int] | None = None):
+                      distinct_points: Sequence[int] | None = None,
+                      frame_scales: Sequence[int] | None = None):
     """The inference model averaged over the four right-handed PCA frames of each patch
     (`FRAME_FLIPS`; a model with ``pca_frame``): (B, S, K, 3) -> ((B, 3) normals, extras).
 
@@ -466,25 +467,24 @@ def apply_over_frames(variables: Variables, patches: jnp.ndarray, *, config: Mod
     four frames are the same set, so the result is exactly equivariant to rotating a patch
     (up to float rounding; the solver's single frame is so only up to its sign choice), for
     four times the network.
+
+    `frame_scales`: the indices of the scales that run in the four frames (None: all); the
+    others run once, in the solver's frame, and every frame's gate sees that. With the
+    first scale alone (a knn model's 64 of 256 distinct points) the cost is about 1.6x the
+    network's instead of 4x; equivariance then holds only where the gate picks that scale.
+    `chunk_size` and `distinct_points` are `apply`'s.
     """
     if not config.pca_frame:
         raise InputError("averaging over frames needs a model with pca_frame = true")
-    normals, weights, logits = [], [], []
-    for flip in FRAME_FLIPS:
-        signs = jnp.broadcast_to(jnp.asarray(flip), patches.shape[:2] + (3,))
-        normal, extras = apply(variables, patches, config=config, chunk_size=chunk_size,
-                               distinct_points=distinct_points, frame_signs=signs)
-        if normals:
-            normal = jnp.where(jnp.sum(normal * normals[0], -1, keepdims=True) < 0,
-                               -normal, normal)
-        normals.append(normal)
-        weights.append(extras["scale_weights"])
-        logits.append(extras["point_logits"])
-    weight = jnp.mean(jnp.stack(weights), axis=0)
-    extras = {"scale_weights": weight,
-              "selected_scale": jnp.argmax(weight, axis=-1).astype(jnp.int32),
-              "point_logits": jnp.mean(jnp.stack(logits), axis=0)}
-    normal = normalize(jnp.sum(jnp.stack(normals), axis=0))
+    check_patches(patches, config)
+    chosen = range(config.num_scales) if frame_scales is None else frame_scales
+    if not chosen or any(not 0 <= s < config.num_scales for s in chosen):
+        raise InputError(f"frame_scales must name scales in 0..{config.num_scales - 1}, "
+                         f"got {tuple(frame_scales)}")
+    frames = tuple(len(FRAME_FLIPS) if s in chosen else 1 for s in range(config.num_scales))
+    normal, extras = inference_nets.apply_in_frames(
+        variables, patches, config, inference_nets.check_distinct(distinct_points, config),
+        chunk_size, frames)
     chex.assert_shape(normal, (patches.shape[0], 3))
     return normal, extras
 

@@ -10,7 +10,7 @@ import pytest
 
 from jaxnormals import config as config_lib
 from jaxnormals import nets, training
-from jaxnormals.errors import ConfigError
+from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.inference import Model, run_network
 from jaxnormals.sampling import PatchBatch
 from tests.conftest import tiny_model_config
@@ -110,13 +110,16 @@ def test_run_network_with_four_frames_is_the_mean_over_frames():
     four = dataclasses.replace(config, inference=dataclasses.replace(config.inference,
                                                                      frame_flips=4))
     rng = np.random.default_rng(3)
-    points = (rng.normal(size=(600, 3)) * [1.0, 0.6, 0.05]).astype(np.float32)
+    points = (rng.normal(size=(4000, 3)) * [1.0, 0.6, 0.05]).astype(np.float32)
     one_model, four_model = Model(config, variables), Model(four, variables)
-    pred = run_network(four_model, points, np.arange(20), keep_patches=True)
+    query = np.argsort(np.linalg.norm(points, axis=1))[:20]  # inside the cloud
+    pred = run_network(four_model, points, query, keep_patches=True)
+    # A patch of a few distinct points has no PCA frame to speak of: rounding decides it.
+    assert min(len(np.unique(p, axis=0)) for p in pred.patches.reshape(-1, 64, 3)) >= 10
     expected, extras = nets.apply_over_frames(variables, jnp.asarray(pred.patches), config=CONFIG)
     assert np.max(angles_deg(pred.normals, expected)) < 0.01
     np.testing.assert_allclose(pred.scale_weights, extras["scale_weights"], atol=1e-5)
-    plain = run_network(one_model, points, np.arange(20)).normals
+    plain = run_network(one_model, points, query).normals
     assert np.max(angles_deg(plain, pred.normals)) > 0.5
 
 
@@ -176,3 +179,66 @@ def test_run_network_refuses_four_frames_without_pca_frames(tiny):
         run_network(tiny, points, np.arange(5), frame_flips=4, name="cloud.xyz")
     with pytest.raises(InputError, match="got 2"):
         run_network(tiny, points, np.arange(5), frame_flips=2)
+
+
+def manual_mean_over_small_frames(variables, patches, config):
+    """The first scale in each of the four frames, the second in the solver's; each
+    frame's gate picks; the picked normals sign-aligned with the first and averaged."""
+    normals = []
+    for flip in nets.FRAME_FLIPS:
+        signs = jnp.ones(patches.shape[:2] + (3,), jnp.float32).at[:, 0].set(jnp.asarray(flip))
+        normal, _ = nets.apply(variables, patches, config=config, frame_signs=signs)
+        normal = np.asarray(normal)
+        if normals:
+            normal = np.where(np.sum(normal * normals[0], -1, keepdims=True) < 0, -normal, normal)
+        normals.append(normal)
+    total = np.sum(normals, axis=0)
+    return total / np.linalg.norm(total, axis=-1, keepdims=True)
+
+
+def test_four_frames_on_the_first_scale_alone():
+    variables = perturbed_variables(CONFIG)
+    patches = jnp.asarray(blob_patches(np.random.default_rng(5), 16, CONFIG))
+    small, extras = nets.apply_over_frames(variables, patches, config=CONFIG, frame_scales=(0,))
+    expected = manual_mean_over_small_frames(variables, patches, CONFIG)
+    assert np.max(angles_deg(small, expected)) < 0.01
+    both, _ = nets.apply_over_frames(variables, patches, config=CONFIG)
+    named, _ = nets.apply_over_frames(variables, patches, config=CONFIG, frame_scales=(1, 0))
+    assert np.max(angles_deg(both, named)) < 1e-4
+    assert np.max(angles_deg(both, small)) > 0.5  # the second scale's frames matter here
+    assert extras["scale_weights"].shape == (16, 2)
+    with pytest.raises(InputError, match="frame_scales must name scales in 0..1"):
+        nets.apply_over_frames(variables, patches, config=CONFIG, frame_scales=(2,))
+
+
+def test_run_network_reads_frame_scales():
+    config = dataclasses.replace(config_lib.Config(), model=CONFIG)
+    small = dataclasses.replace(config, inference=dataclasses.replace(
+        config.inference, frame_flips=4, frame_scales=(0,)))
+    variables = perturbed_variables(CONFIG)
+    points = (np.random.default_rng(6).normal(size=(4000, 3)) * [1.0, 0.6, 0.05]
+              ).astype(np.float32)
+    query = np.argsort(np.linalg.norm(points, axis=1))[:12]
+    pred = run_network(Model(small, variables), points, query, keep_patches=True)
+    expected = manual_mean_over_small_frames(variables, jnp.asarray(pred.patches), CONFIG)
+    assert np.max(angles_deg(pred.normals, expected)) < 0.01
+    everywhere = run_network(Model(small, variables), points, query, frame_scales=())
+    expected_all, _ = nets.apply_over_frames(variables, jnp.asarray(pred.patches), config=CONFIG)
+    assert np.max(angles_deg(everywhere.normals, expected_all)) < 0.01
+    with pytest.raises(InputError, match="frame_scales must name scales"):
+        run_network(Model(small, variables), points, query, frame_scales=(3,))
+
+
+def test_frame_scales_are_checked():
+    base = config_lib.Config(model=CONFIG)
+    with pytest.raises(ConfigError, match="needs inference.frame_flips = 4"):
+        config_lib.validate_inference(dataclasses.replace(base.inference, frame_scales=(0,)))
+    with pytest.raises(ConfigError, match="names a scale twice"):
+        config_lib.validate_inference(dataclasses.replace(base.inference, frame_flips=4,
+                                                          frame_scales=(0, 0)))
+    with pytest.raises(ConfigError, match="frame_scales must name scales in 0..1"):
+        config_lib.validate(dataclasses.replace(base, inference=dataclasses.replace(
+            base.inference, frame_flips=4, frame_scales=(2,))))
+    parsed = config_lib.override(base, ["inference.frame_flips=4", "inference.frame_scales=0"])
+    assert parsed.inference.frame_scales == (0,)
+    config_lib.validate(parsed)

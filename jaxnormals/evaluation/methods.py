@@ -334,6 +334,8 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
                         "complete"]
     if settings.frame_flips != 1:  # absent for 1, so that earlier results stay valid
         fp["frame_flips"] = int(settings.frame_flips)
+        if settings.frame_scales:
+            fp["frame_scales"] = sorted(int(s) for s in set(settings.frame_scales))
     return Method(name=name, predict=predict, fingerprint=fp,
                   scales=tuple(float(s) for s in mc.scales) if len(mc.scales) > 1 else None,
                   plane_classifier=mc.plane_classifier,

@@ -115,12 +115,15 @@ def inference_chunk(model_config) -> int | None:
 
 @functools.lru_cache(maxsize=16)
 def _forward(model_config, with_logits: bool, distinct_points: tuple[int, ...],
-             frame_flips: int = 1):
+             frame_flips: int = 1, frame_scales: tuple[int, ...] = ()):
     """One compiled network per (model config, logits wanted, the patches' distinct point
-    counts, `PatchSampler.distinct_points`, ``inference.frame_flips``): patches ->
-    Prediction."""
+    counts, `PatchSampler.distinct_points`, ``inference.frame_flips`` and
+    ``frame_scales``): patches -> Prediction."""
     chunk = inference_chunk(model_config)
-    network = nets.apply_over_frames if frame_flips == 4 else nets.apply
+    if frame_flips == 4:
+        network = functools.partial(nets.apply_over_frames, frame_scales=frame_scales or None)
+    else:
+        network = nets.apply
 
     def run(variables, patches) -> Prediction:
         normals, extras = network(variables, patches, config=model_config, chunk_size=chunk,
@@ -203,7 +206,8 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
                 name: str | None = None, block_start: int = 0,
                 sampler: PatchSampler | None = None,
                 devices: Sequence[jax.Device] | None = None, dtype: str | None = None,
-                frame_flips: int | None = None) -> Prediction:
+                frame_flips: int | None = None,
+                frame_scales: Sequence[int] | None = None) -> Prediction:
     """Predicts normals at `query_indices` of a cloud (all points when None).
 
     The one network loop of the package: patches are cut block by block (see
@@ -235,6 +239,8 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
       frame_flips: 1 (each patch in its solver's PCA frame) or 4 (the mean over its four
         right-handed frames, `nets.apply_over_frames`: 4x the work), or None for the
         model's ``inference.frame_flips``.
+      frame_scales: the scales that frame_flips = 4 puts in four frames (() or None with
+        the model's ``inference.frame_scales`` empty: all), or None for the model's.
     Returns:
       a `Prediction` of NumPy arrays.
     Raises:
@@ -260,7 +266,13 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
     if frame_flips not in (1, 4) or (frame_flips == 4 and not mc.pca_frame):
         raise InputError(f"frame_flips must be 1, or 4 for a model with PCA frames "
                          f"(pca_frame = {mc.pca_frame}), got {frame_flips!r}", path=name)
-    forward = _forward(mc, with_plane, sampler.distinct_points, frame_flips)
+    frame_scales = tuple(int(s) for s in (model.config.inference.frame_scales
+                                          if frame_scales is None else frame_scales))
+    if any(not 0 <= s < mc.num_scales for s in frame_scales):
+        raise InputError(f"frame_scales must name scales in 0..{mc.num_scales - 1}, got "
+                         f"{frame_scales}", path=name)
+    forward = _forward(mc, with_plane, sampler.distinct_points, frame_flips,
+                       tuple(sorted(set(frame_scales))) if frame_flips == 4 else ())
     rows, replicated = _placement(jax.local_devices() if devices is None else devices)
     if rows is not None:
         batch_size = -(-batch_size // rows.mesh.size) * rows.mesh.size

@@ -151,7 +151,8 @@ class _Run:
                 batch_size=self.options.batch_size, seed=self.options.seed,
                 progress=False if self.split else self.bar, name=label,
                 block_start=start // BLOCK, sampler=self.sampler,
-                dtype=self.settings.dtype, frame_flips=self.settings.frame_flips)
+                dtype=self.settings.dtype, frame_flips=self.settings.frame_flips,
+                frame_scales=self.settings.frame_scales)
             mine[part - first] = pred.normals
             weight[part - first] = filtering.filter_weight(pred.scale_weights)
         if self.split:
