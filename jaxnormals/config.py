@@ -246,7 +246,7 @@ class InferenceConfig:
     frame_flips: int = 1
     # The scales (0-based) that frame_flips = 4 applies to; () = all. The others run once,
     # in the solver's frame: (0,) on a knn model puts the small scale (64 of 256 distinct
-    # points) in four frames for about 1.6x the network's work instead of 4x.
+    # points) in four frames, for 1.46x the network's time instead of 4.47x (MODEL_CARD.md).
     frame_scales: tuple[int, ...] = ()
     # Query points per chunk of the network stage (bounds memory; does not change the
     # result).

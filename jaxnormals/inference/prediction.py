@@ -239,8 +239,8 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
       frame_flips: 1 (each patch in its solver's PCA frame) or 4 (the mean over its four
         right-handed frames, `nets.apply_over_frames`: 4x the work), or None for the
         model's ``inference.frame_flips``.
-      frame_scales: the scales that frame_flips = 4 puts in four frames (() or None with
-        the model's ``inference.frame_scales`` empty: all), or None for the model's.
+      frame_scales: the scales that frame_flips = 4 puts in four frames (empty: all), or
+        None for the model's ``inference.frame_scales``.
     Returns:
       a `Prediction` of NumPy arrays.
     Raises:
