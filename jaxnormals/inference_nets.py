@@ -29,8 +29,9 @@ from jaxnormals.config import ModelConfig
 from jaxnormals.geometry import normalize
 from jaxnormals.precision import rounded_dot
 
-__all__ = ["apply_distinct", "apply_in_frames", "apply_inference", "check_distinct", "folded_affine",
-           "folded_classifier_input", "folded_dense_bn", "folded_pooled_dense_bn", "in_chunks"]
+__all__ = ["apply_distinct", "apply_in_frames", "apply_inference", "check_distinct",
+           "folded_affine", "folded_classifier_input", "folded_dense_bn", "folded_pooled_dense_bn",
+           "in_chunks"]
 
 # flax.linen.BatchNorm's default epsilon, which the folded maps reproduce.
 BATCHNORM_EPSILON = 1e-5
@@ -196,6 +197,10 @@ def apply_in_frames(variables: Variables, patches: jnp.ndarray, config: ModelCon
     scale_net, gate = _subnetworks(variables, config)
     k = config.num_points
     distinct = (k,) * config.num_scales if distinct is None else distinct
+    if len(frames_per_scale) != config.num_scales or any(
+            n not in (1, len(nets.FRAME_FLIPS)) for n in frames_per_scale):
+        raise ValueError(f"frames_per_scale must give 1 or {len(nets.FRAME_FLIPS)} per scale "
+                         f"({config.num_scales}), got {frames_per_scale}")
     flips = jnp.asarray(nets.FRAME_FLIPS)
 
     def run(x: jnp.ndarray):

@@ -24,7 +24,7 @@ def perturbed_variables(config, seed=0, scale=0.3):
     variables = nets.init(jax.random.key(seed), config)
     leaves, tree = jax.tree.flatten(variables["params"])
     keys = jax.random.split(jax.random.key(seed + 1), len(leaves))
-    noisy = [x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)]
+    noisy = [x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
     return dict(variables, params=jax.tree.unflatten(tree, noisy))
 
 
@@ -242,3 +242,16 @@ def test_frame_scales_are_checked():
     parsed = config_lib.override(base, ["inference.frame_flips=4", "inference.frame_scales=0"])
     assert parsed.inference.frame_scales == (0,)
     config_lib.validate(parsed)
+
+
+def test_apply_in_frames_takes_one_or_four_frames_per_scale():
+    from jaxnormals import inference_nets
+
+    variables = perturbed_variables(CONFIG)
+    patches = jnp.asarray(blob_patches(np.random.default_rng(7), 4, CONFIG))
+    for bad in [(2, 1), (4,), (4, 4, 1)]:
+        with pytest.raises(ValueError, match="frames_per_scale must give 1 or 4 per scale"):
+            inference_nets.apply_in_frames(variables, patches, CONFIG, None, None, bad)
+    once, _ = inference_nets.apply_in_frames(variables, patches, CONFIG, None, None, (1, 1))
+    plain, _ = nets.apply(variables, patches, config=CONFIG)
+    assert np.max(angles_deg(once, plain)) < 0.01  # one frame each: the model itself
