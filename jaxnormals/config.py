@@ -337,18 +337,24 @@ def validate(config: Config) -> Config:
         raise ConfigError(f"train.scale_loss_weight must be >= 0 (0 = off), got "
                           f"{t.scale_loss_weight}")
     validate_inference(config.inference)
-    if config.inference.frame_flips != 1 and not m.pca_frame:
-        raise ConfigError("inference.frame_flips = 4 needs model.pca_frame = true: it averages "
-                          "over the axes' signs of the patches' PCA frames")
-    if any(not 0 <= s < len(m.scales) for s in config.inference.frame_scales):
-        raise ConfigError(f"inference.frame_scales must name scales in 0..{len(m.scales) - 1}, "
-                          f"got {config.inference.frame_scales}")
+    check_inference_fits(config.inference, m)
     if t.init_from and len(t.init_from) not in (1, len(m.scales)):
         raise ConfigError(
             f"train.init_from names {len(t.init_from)} runs but model.scales has "
             f"{len(m.scales)}: give one single-scale run per scale, in the same order, "
             f"or one run trained at all of these scales")
     return config
+
+
+def check_inference_fits(i: InferenceConfig, m: ModelConfig) -> None:
+    """Raises ConfigError where inference settings ask for what model `m` lacks (PCA frames
+    to average over, the scales that frame_scales names)."""
+    if i.frame_flips != 1 and not m.pca_frame:
+        raise ConfigError("inference.frame_flips = 4 needs model.pca_frame = true: it averages "
+                          "over the axes' signs of the patches' PCA frames")
+    if any(not 0 <= s < len(m.scales) for s in i.frame_scales):
+        raise ConfigError(f"inference.frame_scales must name scales in 0..{len(m.scales) - 1} "
+                          f"(the model has {len(m.scales)}), got {i.frame_scales}")
 
 
 def validate_inference(i: InferenceConfig) -> InferenceConfig:

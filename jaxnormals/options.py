@@ -245,15 +245,18 @@ class PredictOptions:
         object.__setattr__(self, "settings", settings)
         self.inference(InferenceConfig())  # the settings' names and values, checked now
 
-    def inference(self, model: InferenceConfig) -> InferenceConfig:
+    def inference(self, model: InferenceConfig,
+                  model_config: config_lib.ModelConfig | None = None) -> InferenceConfig:
         """The inference settings the prediction stages read: the model's, changed by the
         preset, then by `settings`, then by `dtype`.
 
         Args:
           model: the model's ``config.inference``.
+          model_config: the model's ``config.model``, to check that the settings fit it
+            (config.check_inference_fits); None skips that check.
         Raises:
-          InputError: a setting that names no field of InferenceConfig, or a value out of
-            its range (config.validate_inference).
+          InputError: a setting that names no field of InferenceConfig, a value out of
+            its range (config.validate_inference), or one the model cannot serve.
         """
         if self.preset is Preset.EXACT:
             resolved = dataclasses.replace(model, fast_variation=0.0, wide_variation=0.0,
@@ -274,7 +277,10 @@ class PredictOptions:
                 resolved = config_lib.replace_path(resolved, field, raw.strip())
             if self.dtype is not None:
                 resolved = dataclasses.replace(resolved, dtype=self.dtype)
-            return config_lib.validate_inference(resolved)
+            config_lib.validate_inference(resolved)
+            if model_config is not None:
+                config_lib.check_inference_fits(resolved, model_config)
+            return resolved
         except ConfigError as exc:
             raise InputError(f"--set: {exc}") from None
 

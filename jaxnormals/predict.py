@@ -252,7 +252,7 @@ def write_normals(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
         for skipped in result.skipped:
             report("skipped", skipped)
     m = resolve_model(model)
-    settings = options.inference(m.config.inference)
+    settings = options.inference(m.config.inference, m.config.model)
     here, processes = jax.process_index(), jax.process_count()
     split_files = processes > 1 and len(jobs) >= processes
     owners = (distributed.assign_files([os.path.getsize(src) for src, _ in jobs])

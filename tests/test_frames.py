@@ -255,3 +255,16 @@ def test_apply_in_frames_takes_one_or_four_frames_per_scale():
     once, _ = inference_nets.apply_in_frames(variables, patches, CONFIG, None, None, (1, 1))
     plain, _ = nets.apply(variables, patches, config=CONFIG)
     assert np.max(angles_deg(once, plain)) < 0.01  # one frame each: the model itself
+
+
+def test_prediction_options_refuse_a_scale_the_model_lacks():
+    from jaxnormals.options import PredictOptions
+
+    options = PredictOptions(settings=["inference.frame_flips=4", "inference.frame_scales=2"])
+    model = config_lib.Config(model=CONFIG)
+    assert options.inference(model.inference).frame_scales == (2,)  # no model: not checked
+    with pytest.raises(InputError, match=r"--set: inference.frame_scales must name scales in "
+                                         r"0..1 \(the model has 2\)"):
+        options.inference(model.inference, model.model)
+    fits = PredictOptions(settings=["inference.frame_flips=4", "inference.frame_scales=1"])
+    assert fits.inference(model.inference, model.model).frame_scales == (1,)

@@ -384,7 +384,7 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
     """
     options = PredictOptions() if options is None else options
     points, _ = check_cloud(points, name=name, plane=True)
-    settings = options.inference(model.config.inference)
+    settings = options.inference(model.config.inference, model.config.model)
     hood = options.neighbourhood
     n = points.shape[0]
     query = np.arange(n) if query_indices is None else check_indices(
