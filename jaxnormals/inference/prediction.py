@@ -31,8 +31,8 @@ from tqdm.auto import tqdm
 
 from jaxnormals import baselines, nets
 from jaxnormals.checks import check_indices, check_int
-from jaxnormals.config import INFERENCE_DTYPES
-from jaxnormals.errors import InputError
+from jaxnormals.config import INFERENCE_DTYPES, check_inference_fits
+from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.inference.models import Model
 from jaxnormals.options import DEFAULT_BATCH_SIZE
 from jaxnormals.sampling import PatchSampler, prefetch, tree_order
@@ -268,9 +268,11 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
                          f"(pca_frame = {mc.pca_frame}), got {frame_flips!r}", path=name)
     frame_scales = tuple(int(s) for s in (model.config.inference.frame_scales
                                           if frame_scales is None else frame_scales))
-    if any(not 0 <= s < mc.num_scales for s in frame_scales):
-        raise InputError(f"frame_scales must name scales in 0..{mc.num_scales - 1}, got "
-                         f"{frame_scales}", path=name)
+    try:
+        check_inference_fits(dataclasses.replace(model.config.inference, frame_flips=frame_flips,
+                                                 frame_scales=frame_scales), mc)
+    except ConfigError as exc:
+        raise InputError(str(exc), path=name) from None
     forward = _forward(mc, with_plane, sampler.distinct_points, frame_flips,
                        tuple(sorted(set(frame_scales))) if frame_flips == 4 else ())
     rows, replicated = _placement(jax.local_devices() if devices is None else devices)
