@@ -248,6 +248,13 @@ class InferenceConfig:
     # in the solver's frame: (0,) on a knn model puts the small scale (64 of 256 distinct
     # points) in four frames, for 1.46x the network's time instead of 4.47x (MODEL_CARD.md).
     frame_scales: tuple[int, ...] = ()
+    # frame_flips = 4 runs the later frames only for patches where the solver frame's gate
+    # gives the frame_scales more than this weight in all; the other patches keep the
+    # solver frame's output (0 = every patch). With (0,) at 0.1 the frames cost little on
+    # noisy clouds, where the gate gives the small scale almost nothing (MODEL_CARD.md).
+    # frame_scales and frame_min_weight act with frame_flips = 4 only: frame_flips = 1 turns
+    # the frames off whatever they say.
+    frame_min_weight: float = 0.0
     # Query points per chunk of the network stage (bounds memory; does not change the
     # result).
     chunk_size: int = 100_000
@@ -365,11 +372,11 @@ def validate_inference(i: InferenceConfig) -> InferenceConfig:
     if i.frame_flips not in (1, 4):
         raise ConfigError(f"inference.frame_flips must be 1 (the solver's PCA frame) or 4 (the "
                           f"mean over the four right-handed frames), got {i.frame_flips!r}")
-    if i.frame_scales and i.frame_flips == 1:
-        raise ConfigError(f"inference.frame_scales = {i.frame_scales} needs "
-                          f"inference.frame_flips = 4: it names the scales put in four frames")
     if len(set(i.frame_scales)) != len(i.frame_scales):
         raise ConfigError(f"inference.frame_scales names a scale twice: {i.frame_scales}")
+    if not 0 <= i.frame_min_weight < 1:
+        raise ConfigError(f"inference.frame_min_weight must be in [0, 1), got "
+                          f"{i.frame_min_weight}")
     for field in ("fast_variation", "wide_variation"):
         if not 0 <= getattr(i, field) <= 1 / 3:
             raise ConfigError(f"inference.{field} must be in [0, 1/3], got "

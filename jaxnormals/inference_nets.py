@@ -17,6 +17,7 @@ to the model (tests/test_nets.py, tests/test_perf_equivalence.py):
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -33,6 +34,11 @@ __all__ = ["apply_distinct", "apply_in_frames", "apply_inference", "check_distin
            "folded_affine", "folded_classifier_input", "folded_dense_bn", "folded_pooled_dense_bn",
            "in_chunks"]
 
+# The sizes, as fractions of the batch, that apply_in_frames cuts its passing patches to
+# (`_on_passing`): each size is one compiled branch; a small one saves the later frames'
+# work where few patches pass, and blocks of a few patches instead run slower than the
+# whole batch (bench/README.md, "Figures behind constants").
+FRAME_BUCKETS = (1 / 16, 1 / 4, 1.0)
 # flax.linen.BatchNorm's default epsilon, which the folded maps reproduce.
 BATCHNORM_EPSILON = 1e-5
 
@@ -179,18 +185,60 @@ def apply_distinct(variables: Variables, patches: jnp.ndarray, config: ModelConf
     return normal, extras
 
 
+def _on_passing(fn, passes: jnp.ndarray, x: jnp.ndarray, first: dict[str, jnp.ndarray],
+                normal: jnp.ndarray):
+    """fn(x, first, normal) on the rows where `passes` (B,) holds, zeros elsewhere.
+
+    The passing rows are moved to the front (a stable sort) and fn runs on the first
+    `size` rows, the smallest of FRAME_BUCKETS (times B) that holds them (`lax.switch`
+    over one branch per size; none when no row passes); its rows are put back in place.
+    fn returns arrays with B leading; rows it did not run on are zero.
+    """
+    batch = x.shape[0]
+    sizes = sorted({max(1, round(batch * share)) for share in FRAME_BUCKETS} | {batch})
+    order = jnp.argsort(~passes, stable=True)
+    inputs = jax.tree.map(lambda a: a[order], (x, first, normal))
+    shapes = jax.eval_shape(fn, *inputs)
+
+    def run_on(size: int):
+        def branch(inputs):
+            out = fn(*jax.tree.map(lambda a: a[:size], inputs))
+            return jax.tree.map(
+                lambda a: jnp.pad(a, ((0, batch - size),) + ((0, 0),) * (a.ndim - 1)), out)
+        return branch
+
+    def none(inputs):
+        return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+    count = jnp.sum(passes)
+    which = jnp.where(count == 0, 0, 1 + jnp.searchsorted(jnp.asarray(sizes), count))
+    out = jax.lax.switch(which, [none] + [run_on(size) for size in sizes], inputs)
+    inverse = jnp.argsort(order)
+    return jax.tree.map(lambda a: a[inverse], out)
+
+
 def apply_in_frames(variables: Variables, patches: jnp.ndarray, config: ModelConfig,
                     distinct: tuple[int, ...] | None, chunk_size: int | None,
-                    frames_per_scale: tuple[int, ...]):
+                    frames_per_scale: tuple[int, ...], min_weight: float = 0.0,
+                    with_logits: bool = True):
     """Inference averaged over PCA frames scale by scale (`nets.apply_over_frames`).
 
     Subnetwork s runs in the first frames_per_scale[s] of `nets.FRAME_FLIPS` (1: the
     solver's frame alone; 4: all four), on its distinct[s] points (all K when None). Frame
     f's normal is the one the gate picks from the scales' features in frame f (a scale with
     one frame: its solver's frame); the normals are sign-aligned with frame 0's and
-    averaged, as are the gate's weights and the point logits. Returns ((B, 3) normals,
-    extras with ``scale_weights`` (B, S), ``selected_scale`` (B,), ``point_logits``
-    (B, S, K)).
+    averaged, as are the gate's weights and the point logits.
+
+    min_weight: the later frames only for patches where the solver frame's gate gives the
+    scales with four frames more than this weight in all (0: every patch); the other
+    patches keep the solver frame's output, the model's own. The later frames run on the
+    passing patches alone, gathered to the front of the batch and cut to the smallest of
+    `FRAME_BUCKETS` that holds them (`_on_passing`), so their cost follows the share that
+    passes.
+    with_logits: average the point logits too; False keeps the solver frame's (the later
+    frames' classifiers then do not run: XLA cannot drop unused work inside a branch).
+    Returns ((B, 3) normals, extras with ``scale_weights`` (B, S), ``selected_scale`` (B,),
+    ``point_logits`` (B, S, K)).
     """
     from jaxnormals import nets  # nets imports this module
 
@@ -201,28 +249,53 @@ def apply_in_frames(variables: Variables, patches: jnp.ndarray, config: ModelCon
             n not in (1, len(nets.FRAME_FLIPS)) for n in frames_per_scale):
         raise ValueError(f"frames_per_scale must give 1 or {len(nets.FRAME_FLIPS)} per scale "
                          f"({config.num_scales}), got {frames_per_scale}")
+    if not 0.0 <= min_weight < 1.0:
+        raise ValueError(f"min_weight must be in [0, 1), got {min_weight}")
+    framed = [s for s, n in enumerate(frames_per_scale) if n > 1]
     flips = jnp.asarray(nets.FRAME_FLIPS)
 
-    def run(x: jnp.ndarray):
-        per_scale = [[_on_distinct(scale_net, s, x[:, s], d, k,
-                                   jnp.broadcast_to(flips[f], (x.shape[0], 3)))
-                      for f in range(frames_per_scale[s])]
-                     for s, d in enumerate(distinct)]
+    def in_frame(x: jnp.ndarray, s: int, f: int) -> dict[str, jnp.ndarray]:
+        return _on_distinct(scale_net, s, x[:, s], distinct[s], k,
+                            jnp.broadcast_to(flips[f], (x.shape[0], 3)))
+
+    def later_frames(x, first: dict[str, jnp.ndarray], first_normal: jnp.ndarray):
+        """Sums over frames 1.. of the aligned normals, gate weights and point logits."""
         normals, weights, logits = [], [], []
-        for f in range(max(frames_per_scale)):
-            out = _stacked([frames[min(f, len(frames) - 1)] for frames in per_scale])
+        for f in range(1, len(nets.FRAME_FLIPS)):
+            out = dict(first)
+            for s in framed:  # this frame's outputs in place of the solver frame's
+                frame_out = in_frame(x, s, f)
+                out = {name: value.at[:, s].set(frame_out[name]) for name, value in out.items()}
             normal, extras = nets.select_scale(out, config, gate)
-            if normals:
-                normal = jnp.where(jnp.sum(normal * normals[0], -1, keepdims=True) < 0,
-                                   -normal, normal)
-            normals.append(normal)
+            normals.append(jnp.where(jnp.sum(normal * first_normal, -1, keepdims=True) < 0,
+                                     -normal, normal))
             weights.append(extras["scale_weights"])
-            logits.append(extras["point_logits"])
-        weight = jnp.mean(jnp.stack(weights), axis=0)
-        return normalize(jnp.sum(jnp.stack(normals), axis=0)), {
-            "scale_weights": weight,
-            "selected_scale": jnp.argmax(weight, axis=-1).astype(jnp.int32),
-            "point_logits": jnp.mean(jnp.stack(logits), axis=0)}
+            if with_logits:
+                logits.append(extras["point_logits"])
+        return tuple(functools.reduce(jnp.add, terms) for terms in (normals, weights, logits)
+                     if terms)
+
+    def run(x: jnp.ndarray):
+        first = _stacked([in_frame(x, s, 0) for s in range(config.num_scales)])
+        normal, extras = nets.select_scale(first, config, gate)
+        weight, logit = extras["scale_weights"], extras["point_logits"]
+        if not framed:
+            return normal, {"scale_weights": weight, "selected_scale": extras["selected_scale"],
+                            "point_logits": logit}
+        if min_weight > 0:
+            passes = jnp.sum(weight[:, framed], axis=-1) > min_weight
+            more = _on_passing(later_frames, passes, x, first, normal)
+        else:
+            passes = jnp.ones(normal.shape[:1], bool)
+            more = later_frames(x, first, normal)
+        frames = float(len(nets.FRAME_FLIPS))
+        normal = jnp.where(passes[:, None], normalize(normal + more[0]), normal)
+        weight = jnp.where(passes[:, None], (weight + more[1]) / frames, weight)
+        if with_logits:
+            logit = jnp.where(passes[:, None, None], (logit + more[2]) / frames, logit)
+        return normal, {"scale_weights": weight,
+                        "selected_scale": jnp.argmax(weight, axis=-1).astype(jnp.int32),
+                        "point_logits": logit}
 
     normal, extras = in_chunks(run, chunk_size, patches)
     chex.assert_shape(normal, (patches.shape[0], 3))

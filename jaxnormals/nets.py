@@ -457,7 +457,8 @@ def apply(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
 def apply_over_frames(variables: Variables, patches: jnp.ndarray, *, config: ModelConfig,
                       chunk_size: int | None = None,
                       distinct_points: Sequence[int] | None = None,
-                      frame_scales: Sequence[int] | None = None):
+                      frame_scales: Sequence[int] | None = None,
+                      min_weight: float = 0.0, with_logits: bool = True):
     """The inference model averaged over the four right-handed PCA frames of each patch
     (`FRAME_FLIPS`; a model with ``pca_frame``): (B, S, K, 3) -> ((B, 3) normals, extras).
 
@@ -473,6 +474,11 @@ def apply_over_frames(variables: Variables, patches: jnp.ndarray, *, config: Mod
     first scale alone (a knn model's 64 of 256 distinct points) it costs 1.46x the network's
     time instead of 4.47x (measured); equivariance then holds only where the gate picks that
     scale.
+    `min_weight`: the frames only for patches where the solver frame's gate gives the
+    `frame_scales` more than this weight in all; the others keep the model's own output
+    (0: every patch). With the first scale at 0.1 a noisy cloud's patches mostly skip them.
+    `with_logits`: False returns the solver frame's ``point_logits`` and skips the other
+    frames' classifiers (faster when they are not read).
     `chunk_size` and `distinct_points` are `apply`'s.
     """
     if not config.pca_frame:
@@ -482,10 +488,12 @@ def apply_over_frames(variables: Variables, patches: jnp.ndarray, *, config: Mod
     if not chosen or any(not 0 <= s < config.num_scales for s in chosen):
         raise InputError(f"frame_scales must name scales in 0..{config.num_scales - 1}, "
                          f"got {tuple(frame_scales)}")
+    if not 0 <= min_weight < 1:
+        raise InputError(f"min_weight must be in [0, 1), got {min_weight}")
     frames = tuple(len(FRAME_FLIPS) if s in chosen else 1 for s in range(config.num_scales))
     normal, extras = inference_nets.apply_in_frames(
         variables, patches, config, inference_nets.check_distinct(distinct_points, config),
-        chunk_size, frames)
+        chunk_size, frames, min_weight=float(min_weight), with_logits=with_logits)
     chex.assert_shape(normal, (patches.shape[0], 3))
     return normal, extras
 

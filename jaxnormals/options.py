@@ -7,7 +7,8 @@ same names, and both build one `PredictOptions`, checked once when it is made:
                     in the cloud's units (one value, as Open3D's KDTreeSearchParam): a
                     `Neighbourhood`, or "model", "knn:64", "radius:0.05"
     preset          speed against accuracy (`Preset`): exact (the network at every point),
-                    balanced (the model's own settings), fast (the wide flat-PCA tier too)
+                    balanced (the model's own settings), fast (the wide flat-PCA tier
+                    too, one PCA frame, no neighbour filter)
     orient          none, consistent (MST propagation), a point (x, y, z) to face, or sensor
                     (each point toward its scan's sensor; files that record one)
     dtype           the network's compute dtype (None: the model's inference.dtype)
@@ -131,7 +132,7 @@ class Preset(enum.Enum):
 
     EXACT = "exact"        # the network at every point
     BALANCED = "balanced"  # the model's inference settings (flat PCA, the shared tier)
-    FAST = "fast"          # balanced, the wide flat-PCA tier on, the filter off (speed)
+    FAST = "fast"          # balanced, the wide flat-PCA tier on, one PCA frame, no filter
 
 
 class Orient(enum.Enum):
@@ -263,7 +264,7 @@ class PredictOptions:
                                            share_angle=0.0)
         elif self.preset is Preset.FAST:
             resolved = dataclasses.replace(
-                model, filter_neighbours=0, wide_variation=model.wide_variation
+                model, filter_neighbours=0, frame_flips=1, wide_variation=model.wide_variation
                 if model.wide_variation > 0 else FAST_WIDE_VARIATION)
         else:
             resolved = model

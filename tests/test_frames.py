@@ -231,8 +231,14 @@ def test_run_network_reads_frame_scales():
 
 def test_frame_scales_are_checked():
     base = config_lib.Config(model=CONFIG)
-    with pytest.raises(ConfigError, match="needs inference.frame_flips = 4"):
-        config_lib.validate_inference(dataclasses.replace(base.inference, frame_scales=(0,)))
+    # With one frame the frames' settings are inert: --set inference.frame_flips=1 turns off
+    # the frames of a model that ships them.
+    config_lib.validate_inference(dataclasses.replace(base.inference, frame_scales=(0,),
+                                                      frame_min_weight=0.1))
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ConfigError, match=r"frame_min_weight must be in \[0, 1\)"):
+            config_lib.validate_inference(dataclasses.replace(
+                base.inference, frame_flips=4, frame_min_weight=bad))
     with pytest.raises(ConfigError, match="names a scale twice"):
         config_lib.validate_inference(dataclasses.replace(base.inference, frame_flips=4,
                                                           frame_scales=(0, 0)))
@@ -268,3 +274,108 @@ def test_prediction_options_refuse_a_scale_the_model_lacks():
         options.inference(model.inference, model.model)
     fits = PredictOptions(settings=["inference.frame_flips=4", "inference.frame_scales=1"])
     assert fits.inference(model.inference, model.model).frame_scales == (1,)
+
+
+def with_balanced_gate(variables, patches, config, spread=2.0):
+    """`variables` with the gate's last layer rescaled so that on `patches` the two
+    scales' logit difference has median 0 and standard deviation `spread`: the gate's
+    weights then span (0, 1) instead of a random init's one-sided choice."""
+    _, extras = nets.apply(variables, patches, config=config)
+    dense = variables["params"]["gate"]["Dense_0"]
+    logits = np.asarray(extras["scale_logits"])
+    bias = np.asarray(dense["bias"])
+    u = (logits[:, 0] - logits[:, 1]) - (bias[0] - bias[1])
+    a = spread / np.std(u)
+    new = {"kernel": dense["kernel"] * a,
+           "bias": jnp.asarray([-a * np.median(u), 0.0], jnp.float32)}
+    gate = dict(variables["params"]["gate"], Dense_0=new)
+    return dict(variables, params=dict(variables["params"], gate=gate))
+
+
+def test_min_weight_gives_the_frames_where_the_first_scale_has_weight():
+    """Passing patches (the solver frame's gate gives the first scale more than the weight)
+    get the four frames' output, the others the model's own; every bucket size of the
+    switch is met (batch 64: 4, 16 and 64 rows) and none passing."""
+    patches = jnp.asarray(blob_patches(np.random.default_rng(8), 64, CONFIG))
+    variables = with_balanced_gate(perturbed_variables(CONFIG), patches, CONFIG)
+    plain, e_plain = nets.apply(variables, patches, config=CONFIG)
+    full, e_full = nets.apply_over_frames(variables, patches, config=CONFIG, frame_scales=(0,))
+    small_weight = np.asarray(e_plain["scale_weights"])[:, 0]
+    assert np.ptp(small_weight) > 0.1  # the gate tells these patches apart
+    gated_fn = jax.jit(lambda p, w: nets.apply_over_frames(
+        variables, p, config=CONFIG, frame_scales=(0,), min_weight=w), static_argnums=1)
+    ranked = np.sort(small_weight)
+    for passing in (0, 1, 3, 10, 40, 64):  # 64: min_weight 0, every patch without a switch
+        # halfway between two patches' weights: jit's rounding does not move one across
+        if passing in (0, 64):
+            weight = (float(ranked[-1]) + 1.0) / 2 if passing == 0 else 0.0
+        else:
+            assert ranked[-passing] - ranked[-1 - passing] > 1e-4  # no near-tie at the cut
+            weight = float(ranked[-1 - passing] + ranked[-passing]) / 2
+        gated, e_gated = gated_fn(patches, weight)
+        passes = small_weight > weight
+        assert passes.sum() == passing
+        assert np.max(angles_deg(gated[passes], full[passes]), initial=0) < 0.01
+        assert np.max(angles_deg(gated[~passes], plain[~passes]), initial=0) < 0.01
+        np.testing.assert_allclose(np.asarray(e_gated["scale_weights"])[passes],
+                                   np.asarray(e_full["scale_weights"])[passes], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(e_gated["scale_weights"])[~passes],
+                                   np.asarray(e_plain["scale_weights"])[~passes], atol=1e-5)
+    # the frames change the answer here, so the two groups above tell the rule apart
+    assert np.max(angles_deg(full, plain)) > 0.5
+    with pytest.raises(InputError, match=r"min_weight must be in \[0, 1\)"):
+        nets.apply_over_frames(variables, patches, config=CONFIG, min_weight=1.0)
+
+
+def test_without_logits_the_frames_give_the_same_normals():
+    patches = jnp.asarray(blob_patches(np.random.default_rng(9), 16, CONFIG))
+    variables = with_balanced_gate(perturbed_variables(CONFIG), patches, CONFIG)
+    for weight in (0.0, 0.3):
+        kept, e_kept = nets.apply_over_frames(variables, patches, config=CONFIG,
+                                              frame_scales=(0,), min_weight=weight)
+        fast, e_fast = nets.apply_over_frames(variables, patches, config=CONFIG,
+                                              frame_scales=(0,), min_weight=weight,
+                                              with_logits=False)
+        assert np.max(angles_deg(kept, fast)) < 1e-4
+        np.testing.assert_allclose(e_kept["scale_weights"], e_fast["scale_weights"], atol=1e-6)
+    _, e_plain = nets.apply(variables, patches, config=CONFIG)
+    np.testing.assert_allclose(e_fast["point_logits"], e_plain["point_logits"], atol=1e-5)
+
+
+def test_run_network_reads_frame_min_weight_and_one_frame_turns_frames_off():
+    config = dataclasses.replace(config_lib.Config(), model=CONFIG)
+    gated = dataclasses.replace(config, inference=dataclasses.replace(
+        config.inference, frame_flips=4, frame_scales=(0,), frame_min_weight=0.999))
+    points = (np.random.default_rng(10).normal(size=(4000, 3)) * [1.0, 0.6, 0.05]
+              ).astype(np.float32)
+    query = np.argsort(np.linalg.norm(points, axis=1))[:12]
+    first = run_network(Model(config, perturbed_variables(CONFIG)), points, query,
+                        keep_patches=True)
+    variables = with_balanced_gate(perturbed_variables(CONFIG), jnp.asarray(first.patches),
+                                   CONFIG)
+    model = Model(gated, variables)
+    plain = run_network(Model(config, variables), points, query)
+    everywhere = run_network(model, points, query, frame_min_weight=0.0)
+    assert np.max(angles_deg(everywhere.normals, plain.normals)) > 0.5
+    weight = float(np.median(plain.scale_weights[:, 0]))
+    passing = plain.scale_weights[:, 0] > weight
+    assert 0 < passing.sum() < passing.size
+    half = run_network(model, points, query, frame_min_weight=weight)
+    assert np.max(angles_deg(half.normals[~passing], plain.normals[~passing])) < 0.01
+    assert np.max(angles_deg(half.normals[passing], everywhere.normals[passing])) < 0.01
+    none_pass = run_network(model, points, query)  # the model's 0.999
+    assert np.max(angles_deg(none_pass.normals, plain.normals)) < 0.01
+    one_frame = run_network(model, points, query, frame_flips=1)
+    np.testing.assert_allclose(one_frame.normals, plain.normals, atol=1e-6)
+    with pytest.raises(InputError, match="frame_min_weight must be in"):
+        run_network(model, points, query, frame_min_weight=2.0)
+
+
+def test_fast_preset_runs_one_frame():
+    from jaxnormals.options import PredictOptions
+
+    shipped = dataclasses.replace(config_lib.InferenceConfig(), frame_flips=4, frame_scales=(0,),
+                                  frame_min_weight=0.1)
+    assert PredictOptions(preset="fast").inference(shipped).frame_flips == 1
+    assert PredictOptions(preset="exact").inference(shipped).frame_flips == 4
+    assert PredictOptions(settings=["inference.frame_flips=1"]).inference(shipped).frame_flips == 1

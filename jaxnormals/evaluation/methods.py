@@ -336,6 +336,8 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         fp["frame_flips"] = int(settings.frame_flips)
         if settings.frame_scales:
             fp["frame_scales"] = sorted(int(s) for s in set(settings.frame_scales))
+        if settings.frame_min_weight:
+            fp["frame_min_weight"] = float(settings.frame_min_weight)
     return Method(name=name, predict=predict, fingerprint=fp,
                   scales=tuple(float(s) for s in mc.scales) if len(mc.scales) > 1 else None,
                   plane_classifier=mc.plane_classifier,

@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 
 from jaxnormals import baselines, nets
 from jaxnormals.checks import check_indices, check_int
-from jaxnormals.config import INFERENCE_DTYPES, check_inference_fits
+from jaxnormals.config import INFERENCE_DTYPES, check_inference_fits, validate_inference
 from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.inference.models import Model
 from jaxnormals.options import DEFAULT_BATCH_SIZE
@@ -115,13 +115,15 @@ def inference_chunk(model_config) -> int | None:
 
 @functools.lru_cache(maxsize=16)
 def _forward(model_config, with_logits: bool, distinct_points: tuple[int, ...],
-             frame_flips: int = 1, frame_scales: tuple[int, ...] = ()):
+             frame_flips: int = 1, frame_scales: tuple[int, ...] = (),
+             frame_min_weight: float = 0.0):
     """One compiled network per (model config, logits wanted, the patches' distinct point
-    counts, `PatchSampler.distinct_points`, ``inference.frame_flips`` and
-    ``frame_scales``): patches -> Prediction."""
+    counts, `PatchSampler.distinct_points`, ``inference.frame_flips``, ``frame_scales`` and
+    ``frame_min_weight``): patches -> Prediction."""
     chunk = inference_chunk(model_config)
     if frame_flips == 4:
-        network = functools.partial(nets.apply_over_frames, frame_scales=frame_scales or None)
+        network = functools.partial(nets.apply_over_frames, frame_scales=frame_scales or None,
+                                    min_weight=frame_min_weight, with_logits=with_logits)
     else:
         network = nets.apply
 
@@ -207,7 +209,8 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
                 sampler: PatchSampler | None = None,
                 devices: Sequence[jax.Device] | None = None, dtype: str | None = None,
                 frame_flips: int | None = None,
-                frame_scales: Sequence[int] | None = None) -> Prediction:
+                frame_scales: Sequence[int] | None = None,
+                frame_min_weight: float | None = None) -> Prediction:
     """Predicts normals at `query_indices` of a cloud (all points when None).
 
     The one network loop of the package: patches are cut block by block (see
@@ -241,6 +244,9 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
         model's ``inference.frame_flips``.
       frame_scales: the scales that frame_flips = 4 puts in four frames (empty: all), or
         None for the model's ``inference.frame_scales``.
+      frame_min_weight: with frame_flips = 4, the frames only for patches where the solver
+        frame's gate gives the frame scales more than this weight (0: every patch), or None
+        for the model's ``inference.frame_min_weight``.
     Returns:
       a `Prediction` of NumPy arrays.
     Raises:
@@ -268,13 +274,19 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
                          f"(pca_frame = {mc.pca_frame}), got {frame_flips!r}", path=name)
     frame_scales = tuple(int(s) for s in (model.config.inference.frame_scales
                                           if frame_scales is None else frame_scales))
+    frame_min_weight = float(model.config.inference.frame_min_weight
+                             if frame_min_weight is None else frame_min_weight)
     try:
-        check_inference_fits(dataclasses.replace(model.config.inference, frame_flips=frame_flips,
-                                                 frame_scales=frame_scales), mc)
+        settings = dataclasses.replace(model.config.inference, frame_flips=frame_flips,
+                                       frame_scales=frame_scales,
+                                       frame_min_weight=frame_min_weight)
+        validate_inference(settings)
+        check_inference_fits(settings, mc)
     except ConfigError as exc:
         raise InputError(str(exc), path=name) from None
     forward = _forward(mc, with_plane, sampler.distinct_points, frame_flips,
-                       tuple(sorted(set(frame_scales))) if frame_flips == 4 else ())
+                       tuple(sorted(set(frame_scales))) if frame_flips == 4 else (),
+                       frame_min_weight if frame_flips == 4 else 0.0)
     rows, replicated = _placement(jax.local_devices() if devices is None else devices)
     if rows is not None:
         batch_size = -(-batch_size // rows.mesh.size) * rows.mesh.size
