@@ -10,7 +10,10 @@ to the model (tests/test_nets.py, tests/test_perf_equivalence.py):
   inference;
 - distinct points: under the knn rule with K_s < K a patch of scale s is its first K_s points
   tiled, so subnetwork s runs on those alone (`apply_distinct`);
-- chunks: a batch run a few patches at a time inside one `lax.map` (`in_chunks`).
+- chunks: a batch run a few patches at a time inside one `lax.map` (`in_chunks`);
+- PCA frames: subnetworks run in the four right-handed frames of their patches and the
+  picked normals averaged (`apply_in_frames`, behind `nets.apply_over_frames`), on every
+  patch or only where the gate gives the framed scales weight (the others skip the work).
 
 `apply_inference` is `nets.apply` in inference mode: it picks among these paths.
 """

@@ -361,6 +361,10 @@ def test_run_network_reads_frame_min_weight_and_one_frame_turns_frames_off():
     passing = plain.scale_weights[:, 0] > weight
     assert 0 < passing.sum() < passing.size
     half = run_network(model, points, query, frame_min_weight=weight)
+    # other batches gather other patches beside each one: the same normals, to rounding
+    # (one frame differs by 1.7e-6 here between these batch sizes)
+    np.testing.assert_allclose(run_network(model, points, query, frame_min_weight=weight,
+                                           batch_size=5).normals, half.normals, atol=1e-5)
     assert np.max(angles_deg(half.normals[~passing], plain.normals[~passing])) < 0.01
     assert np.max(angles_deg(half.normals[passing], everywhere.normals[passing])) < 0.01
     none_pass = run_network(model, points, query)  # the model's 0.999

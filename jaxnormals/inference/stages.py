@@ -12,7 +12,8 @@ of them (returns their positions, normals and sources) and reports one line of t
                 (`sharing.share_flat`)
     shared      knn models: the network at every share_stride-th point (the anchors), their
                 agreeing mean between them, the network where they disagree (`sharing`)
-    network     the network (`run_network`) at every point left
+    network     the network (`run_network`) at every point left (with the shipped weights, the
+                small scale averaged over its patch's PCA frames where the gate reads it)
     filter      then, where inference.filter_neighbours > 0 (knn models; the shipped weights,
                 not the fast preset), each network normal moved towards its neighbours'
                 (`filtering`) where those are all in the query (a whole cloud: everywhere;
