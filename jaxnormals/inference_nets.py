@@ -195,7 +195,8 @@ def _on_passing(fn, passes: jnp.ndarray, x: jnp.ndarray, first: dict[str, jnp.nd
     The passing rows are moved to the front (a stable sort) and fn runs on the first
     `size` rows, the smallest of FRAME_BUCKETS (times B) that holds them (`lax.switch`
     over one branch per size; none when no row passes); its rows are put back in place.
-    fn returns arrays with B leading; rows it did not run on are zero.
+    fn returns arrays with B leading; rows it did not run on are zero. Under `vmap` the
+    switch runs every branch: the same result, without the saving.
     """
     batch = x.shape[0]
     sizes = sorted({max(1, round(batch * share)) for share in FRAME_BUCKETS} | {batch})
