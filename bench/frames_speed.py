@@ -62,9 +62,8 @@ def main() -> None:
                    for i in range(0, query.size, args.batch_size)]
         forwards = {name: _forward(mc, False, sampler.distinct_points, *v)
                     for name, v in variants.items()}
-        first = {name: jax.block_until_ready(f(model.variables, batches[0]))
-                 for name, f in forwards.items()}
-        del first
+        for forward in forwards.values():  # compile outside the timed rounds
+            jax.block_until_ready(forward(model.variables, batches[0]))
         seconds: dict[str, list[float]] = {name: [] for name in forwards}
         weights = []
         for r in range(args.rounds):

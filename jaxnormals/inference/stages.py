@@ -22,7 +22,10 @@ of them (returns their positions, normals and sources) and reports one line of t
 A stage whose threshold is 0 does not run (the exact preset turns every classical stage off).
 Where the network runs, a knn model's normal is exactly the full network's: a knn patch
 depends on (seed, its centre) alone. The result depends only on the cloud, the seed and the
-settings, not on the batch size, the chunk size or the number of processes.
+settings, not on the batch size, the chunk size or the number of processes; with
+inference.frame_min_weight > 0 (the shipped weights) only up to float rounding, because the
+later frames run on as many patches as pass in each batch (measured: at most 0.0002 degrees
+when far strays reorder the batches of 8 validation clouds).
 """
 
 from __future__ import annotations
