@@ -4,13 +4,14 @@ Patches of a mesh's cloud (the bunny by default) at several noise levels, cut by
 model's sampler in the tree's order (as `run_network` cuts them), in batches of the
 prediction's size; for each noise level: the one-frame network, the small scale in four
 frames on every patch (``inference.frame_min_weight = 0``), and the same only where the
-solver frame's gate gives the small scale more than a weight (the shipped 0.1), through the
-jitted function `run_network` calls (`inference.prediction._forward`). Prints one JSON line
-per (noise, variant): patches/s (median of alternating rounds), the time against one frame,
-and the share of patches that pass the weight.
+solver frame's gate gives the small scale more than a weight (the shipped 0.1), and that at
+several neighbour counts (``inference.frame_neighbours``, the shipped 56, 64, 72), through
+the jitted function `run_network` calls (`inference.prediction._forward`). Prints one JSON
+line per (noise, variant): patches/s (median of alternating rounds), the time against one
+frame, and the share of patches that pass the weight.
 
 Usage: ``python bench/frames_speed.py [--noise 0,0.001,0.006] [--points 100000]
-[--batches 40] [--rounds 5] [--min-weight 0.1]``.
+[--batches 40] [--rounds 5] [--min-weight 0.1] [--neighbours 56,64,72]``.
 """
 
 from __future__ import annotations
@@ -43,14 +44,20 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE)
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--min-weight", type=float, default=0.1)
+    p.add_argument("--neighbours", default="56,64,72",
+                   help="the small scale's neighbour counts of the last variant ('': none)")
     args = p.parse_args()
 
     from predict_end_to_end import noisy_cloud  # bench/ is on sys.path when run as a script
 
     model = resolve_model(args.ckpt)
     mc = model.config.model
+    counts = tuple(int(c) for c in args.neighbours.split(",") if c)
     variants = {"one frame": (1, (), 0.0), "small scale x4": (4, (0,), 0.0),
                 f"small scale x4 where > {args.min_weight:g}": (4, (0,), args.min_weight)}
+    if counts:
+        variants[f"small scale x4 at {args.neighbours} where > {args.min_weight:g}"] = (
+            4, (0,), args.min_weight, counts)
     rng = np.random.default_rng(0)
     for noise in (float(x) for x in args.noise.split(",")):
         points, _ = noisy_cloud(args.mesh, args.points, noise, rng)

@@ -36,6 +36,10 @@ KNN_REFERENCE_COUNT = 64
 KNN_REFERENCE_SCALE = 0.015
 
 
+# The fewest points of a view at another neighbour count (inference.frame_neighbours): a
+# PCA frame needs three.
+MIN_VIEW_POINTS = 3
+
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """The network: what a checkpoint needs to be rebuilt."""
@@ -252,9 +256,15 @@ class InferenceConfig:
     # gives the frame_scales more than this weight in all; the other patches keep the
     # solver frame's output (0 = every patch). With (0,) at 0.1 the frames cost little on
     # noisy clouds, where the gate gives the small scale almost nothing (MODEL_CARD.md).
-    # frame_scales and frame_min_weight act with frame_flips = 4 only: frame_flips = 1 turns
-    # the frames off whatever they say.
     frame_min_weight: float = 0.0
+    # The neighbour counts (a knn model's) at which the frame_scales run in each of the four
+    # frames, their own count among them; the other counts' patches are the nearest points
+    # of the last scale's patch (inference_nets.nearest_views), and every (count, frame)
+    # view's normal joins the mean. () = the own count only. (56, 64, 72) on the shipped
+    # model's small scale: MODEL_CARD.md.
+    # frame_scales, frame_min_weight and frame_neighbours act with frame_flips = 4 only:
+    # frame_flips = 1 turns the frames off whatever they say.
+    frame_neighbours: tuple[int, ...] = ()
     # Query points per chunk of the network stage (bounds memory; does not change the
     # result).
     chunk_size: int = 100_000
@@ -353,6 +363,37 @@ def validate(config: Config) -> Config:
     return config
 
 
+def check_view_counts(config: ModelConfig, framed: Sequence[int],
+                      neighbour_counts: Sequence[int]) -> tuple[int, ...]:
+    """The counts of `neighbour_counts` besides the framed scales' own, checked: the views
+    are cut from the last scale's patch (`inference_nets.nearest_views`), so the model must
+    be knn, that patch must be all of the last scale's K nearest points, and no count may
+    exceed K.
+
+    Raises:
+      ConfigError: counts that model and framed scales cannot give.
+    """
+    counts = tuple(int(c) for c in neighbour_counts)
+    if not counts:
+        return ()
+    last = config.num_scales - 1
+    if config.neighbourhood != "knn" or config.neighbours[last] != config.num_points:
+        raise ConfigError(f"the counts {counts} need a knn model whose last scale's patch is "
+                          f"all of its K nearest points (this one: {config.neighbourhood} "
+                          f"{config.neighbours}, K = {config.num_points})")
+    own = {config.neighbours[s] for s in framed}
+    if not framed or last in framed or len(own) != 1:
+        raise ConfigError(f"the counts {counts} are for framed scales before the last that "
+                          f"share one neighbour count (framed: {list(framed)}, neighbours "
+                          f"{config.neighbours})")
+    if not own <= set(counts) or len(set(counts)) != len(counts) or any(
+            not MIN_VIEW_POINTS <= c <= config.num_points for c in counts):
+        raise ConfigError(f"the counts {counts} must be distinct, in {MIN_VIEW_POINTS}.."
+                          f"{config.num_points}, and include the framed scale's own "
+                          f"{min(own)}")
+    return tuple(c for c in counts if c not in own)
+
+
 def check_inference_fits(i: InferenceConfig, m: ModelConfig) -> None:
     """Raises ConfigError where inference settings ask for what model `m` lacks (PCA frames
     to average over, the scales that frame_scales names)."""
@@ -362,6 +403,12 @@ def check_inference_fits(i: InferenceConfig, m: ModelConfig) -> None:
     if any(not 0 <= s < len(m.scales) for s in i.frame_scales):
         raise ConfigError(f"inference.frame_scales must name scales in 0..{len(m.scales) - 1} "
                           f"(the model has {len(m.scales)}), got {i.frame_scales}")
+    if i.frame_flips == 4 and i.frame_neighbours:
+        try:
+            check_view_counts(m, sorted(set(i.frame_scales or range(len(m.scales)))),
+                              i.frame_neighbours)
+        except ConfigError as exc:
+            raise ConfigError(f"inference.frame_neighbours: {exc}") from None
 
 
 def validate_inference(i: InferenceConfig) -> InferenceConfig:
@@ -377,6 +424,10 @@ def validate_inference(i: InferenceConfig) -> InferenceConfig:
     if not 0 <= i.frame_min_weight < 1:
         raise ConfigError(f"inference.frame_min_weight must be in [0, 1), got "
                           f"{i.frame_min_weight}")
+    if len(set(i.frame_neighbours)) != len(i.frame_neighbours) or any(
+            c < MIN_VIEW_POINTS for c in i.frame_neighbours):
+        raise ConfigError(f"inference.frame_neighbours must be distinct counts >= "
+                          f"{MIN_VIEW_POINTS}, got {i.frame_neighbours}")
     for field in ("fast_variation", "wide_variation"):
         if not 0 <= getattr(i, field) <= 1 / 3:
             raise ConfigError(f"inference.{field} must be in [0, 1/3], got "

@@ -13,7 +13,9 @@ to the model (tests/test_nets.py, tests/test_perf_equivalence.py):
 - chunks: a batch run a few patches at a time inside one `lax.map` (`in_chunks`);
 - PCA frames: subnetworks run in the four right-handed frames of their patches and the
   picked normals averaged (`apply_in_frames`, behind `nets.apply_over_frames`), on every
-  patch or only where the gate gives the framed scales weight (the others skip the work).
+  patch or only where the gate gives the framed scales weight (the others skip the work);
+  a knn scale also at other neighbour counts, cut from the largest scale's patch
+  (`nearest_views`).
 
 `apply_inference` is `nets.apply` in inference mode: it picks among these paths.
 """
@@ -29,13 +31,13 @@ import jax
 import jax.numpy as jnp
 
 from jaxnormals import pooling
-from jaxnormals.config import ModelConfig
+from jaxnormals.config import ModelConfig, check_view_counts
 from jaxnormals.geometry import normalize
 from jaxnormals.precision import rounded_dot
 
 __all__ = ["apply_distinct", "apply_in_frames", "apply_inference", "check_distinct",
            "folded_affine", "folded_classifier_input", "folded_dense_bn", "folded_pooled_dense_bn",
-           "in_chunks"]
+           "in_chunks", "nearest_views"]
 
 # The sizes, as fractions of the batch, that apply_in_frames cuts its passing patches to
 # (`_on_passing`): each size is one compiled branch; a small one saves the later frames'
@@ -221,10 +223,34 @@ def _on_passing(fn, passes: jnp.ndarray, x: jnp.ndarray, first: dict[str, jnp.nd
     return jax.tree.map(lambda a: a[inverse], out)
 
 
+def nearest_views(patch: jnp.ndarray, counts: Sequence[int]) -> list[jnp.ndarray]:
+    """Knn patches of fewer neighbours cut from a larger one: for each count c, the c points
+    of `patch` nearest its centre (the origin), divided by the distance to the c-th of them
+    (an all-zero view stays zero), as the sampler's knn rule cuts them from the cloud.
+
+    Args:
+      patch: (B, K, 3) every one of a centre's K nearest points (any order), relative to it.
+      counts: view sizes, each in [1, K].
+    Returns:
+      [(B, c, 3) for c in counts], nearest first.
+    """
+    chex.assert_rank(patch, 3)
+    if not counts or any(not 1 <= c <= patch.shape[1] for c in counts):
+        raise ValueError(f"view counts must be in 1..{patch.shape[1]}, got {tuple(counts)}")
+    negated, nearest = jax.lax.top_k(-jnp.linalg.norm(patch, axis=-1), max(counts))
+    points = jnp.take_along_axis(patch, nearest[..., None], axis=1)
+    views = []
+    for c in counts:
+        radius = -negated[:, c - 1]
+        radius = jnp.where(radius > 0, radius, 1.0)
+        views.append(points[:, :c] / radius[:, None, None])
+    return views
+
+
 def apply_in_frames(variables: Variables, patches: jnp.ndarray, config: ModelConfig,
                     distinct: tuple[int, ...] | None, chunk_size: int | None,
                     frames_per_scale: tuple[int, ...], min_weight: float = 0.0,
-                    with_logits: bool = True):
+                    with_logits: bool = True, neighbour_counts: tuple[int, ...] = ()):
     """Inference averaged over PCA frames scale by scale (`nets.apply_over_frames`).
 
     Subnetwork s runs in the first frames_per_scale[s] of `nets.FRAME_FLIPS` (1: the
@@ -241,6 +267,12 @@ def apply_in_frames(variables: Variables, patches: jnp.ndarray, config: ModelCon
     passes.
     with_logits: average the point logits too; False keeps the solver frame's (the later
     frames' classifiers then do not run: XLA cannot drop unused work inside a branch).
+    neighbour_counts: the neighbour counts (a knn model's; its own among them) at which the
+    scales with four frames run in each frame, the others cut from the last scale's patch
+    (`nearest_views`: that patch must hold all of its K nearest points); every (count,
+    frame) view's normal is one term of the mean, as are its gate weights; the point
+    logits are averaged over the own count's frames. () or the own count alone: the frames
+    only.
     Returns ((B, 3) normals, extras with ``scale_weights`` (B, S), ``selected_scale`` (B,),
     ``point_logits`` (B, S, K)).
     """
@@ -257,27 +289,53 @@ def apply_in_frames(variables: Variables, patches: jnp.ndarray, config: ModelCon
         raise ValueError(f"min_weight must be in [0, 1), got {min_weight}")
     framed = [s for s, n in enumerate(frames_per_scale) if n > 1]
     flips = jnp.asarray(nets.FRAME_FLIPS)
+    other_counts = check_view_counts(config, framed, neighbour_counts)
 
     def in_frame(x: jnp.ndarray, s: int, f: int) -> dict[str, jnp.ndarray]:
         return _on_distinct(scale_net, s, x[:, s], distinct[s], k,
                             jnp.broadcast_to(flips[f], (x.shape[0], 3)))
 
+    def picked(first: dict[str, jnp.ndarray], framed_outs: dict[int, dict], copies: int,
+               first_normal: jnp.ndarray, keep_logits: bool):
+        """Sums over `copies` frames of the gate's picks, the framed scales' outputs
+        (`framed_outs`, rows frame-major: copies * B) in place of the solver frame's: the
+        normals aligned with `first_normal`, the gate weights and (with `keep_logits`) the
+        point logits."""
+        batch = first_normal.shape[0]
+        out = {name: jnp.concatenate([value] * copies) for name, value in first.items()}
+        for s, frame_out in framed_outs.items():
+            names = frame_out if keep_logits else ("normal", "global_feature", "rotation")
+            out.update({name: out[name].at[:, s].set(frame_out[name]) for name in names})
+        normal, extras = nets.select_scale(out, config, gate)
+        normal = normal.reshape(copies, batch, 3)
+        normal = jnp.where(jnp.sum(normal * first_normal, -1, keepdims=True) < 0, -normal, normal)
+        sums = [jnp.sum(normal, 0),
+                jnp.sum(extras["scale_weights"].reshape(copies, batch, -1), 0)]
+        if keep_logits:
+            sums.append(jnp.sum(extras["point_logits"].reshape((copies, batch)
+                                                               + first["point_logits"].shape[1:]),
+                                0))
+        return sums
+
     def later_frames(x, first: dict[str, jnp.ndarray], first_normal: jnp.ndarray):
-        """Sums over frames 1.. of the aligned normals, gate weights and point logits."""
-        normals, weights, logits = [], [], []
-        for f in range(1, len(nets.FRAME_FLIPS)):
-            out = dict(first)
-            for s in framed:  # this frame's outputs in place of the solver frame's
-                frame_out = in_frame(x, s, f)
-                out = {name: value.at[:, s].set(frame_out[name]) for name, value in out.items()}
-            normal, extras = nets.select_scale(out, config, gate)
-            normals.append(jnp.where(jnp.sum(normal * first_normal, -1, keepdims=True) < 0,
-                                     -normal, normal))
-            weights.append(extras["scale_weights"])
-            if with_logits:
-                logits.append(extras["point_logits"])
-        return tuple(functools.reduce(jnp.add, terms) for terms in (normals, weights, logits)
-                     if terms)
+        """Sums over the later views (frames 1.. at the own count, every frame at the other
+        counts) of the aligned normals, gate weights and (own count) point logits. Each
+        count's frames run as one batch of frame-major rows: one call per scale and count,
+        not per frame (on a few passing patches the calls' overhead is most of the time)."""
+        batch = x.shape[0]
+        later = flips[1:]
+        signs = jnp.repeat(later, batch, axis=0)
+        own = {s: _on_distinct(scale_net, s, jnp.concatenate([x[:, s]] * len(later)),
+                               distinct[s], k, signs) for s in framed}
+        terms = [picked(first, own, len(later), first_normal, with_logits)]
+        if other_counts:
+            every = jnp.repeat(flips, batch, axis=0)
+            for view in nearest_views(x[:, -1], other_counts):
+                rows = jnp.concatenate([view] * len(flips))
+                views = {s: scale_net(s, rows, every) for s in framed}
+                terms.append(picked(first, views, len(flips), first_normal, False))
+        return tuple([functools.reduce(jnp.add, [t[i] for t in terms]) for i in range(2)]
+                     + ([terms[0][2]] if with_logits else []))
 
     def run(x: jnp.ndarray):
         first = _stacked([in_frame(x, s, 0) for s in range(config.num_scales)])
@@ -293,8 +351,9 @@ def apply_in_frames(variables: Variables, patches: jnp.ndarray, config: ModelCon
             passes = jnp.ones(normal.shape[:1], bool)
             more = later_frames(x, first, normal)
         frames = float(len(nets.FRAME_FLIPS))
+        views = frames * (1 + len(other_counts))
         normal = jnp.where(passes[:, None], normalize(normal + more[0]), normal)
-        weight = jnp.where(passes[:, None], (weight + more[1]) / frames, weight)
+        weight = jnp.where(passes[:, None], (weight + more[1]) / views, weight)
         if with_logits:
             logit = jnp.where(passes[:, None, None], (logit + more[2]) / frames, logit)
         return normal, {"scale_weights": weight,

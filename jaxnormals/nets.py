@@ -458,7 +458,8 @@ def apply_over_frames(variables: Variables, patches: jnp.ndarray, *, config: Mod
                       chunk_size: int | None = None,
                       distinct_points: Sequence[int] | None = None,
                       frame_scales: Sequence[int] | None = None,
-                      min_weight: float = 0.0, with_logits: bool = True):
+                      min_weight: float = 0.0, with_logits: bool = True,
+                      neighbour_counts: Sequence[int] = ()):
     """The inference model averaged over the four right-handed PCA frames of each patch
     (`FRAME_FLIPS`; a model with ``pca_frame``): (B, S, K, 3) -> ((B, 3) normals, extras).
 
@@ -479,6 +480,10 @@ def apply_over_frames(variables: Variables, patches: jnp.ndarray, *, config: Mod
     (0: every patch). With the first scale at 0.1 a noisy cloud's patches mostly skip them.
     `with_logits`: False returns the solver frame's ``point_logits`` and skips the other
     frames' classifiers (faster when they are not read).
+    `neighbour_counts`: a knn model's `frame_scales` (one neighbour count among them, the
+    last scale not framed) also run at these counts in every frame, each view the nearest
+    points of the last scale's patch (`inference_nets.nearest_views`), and every view's
+    normal joins the mean; () or the own count alone: the frames only.
     `chunk_size` and `distinct_points` are `apply`'s.
     """
     if not config.pca_frame:
@@ -491,9 +496,15 @@ def apply_over_frames(variables: Variables, patches: jnp.ndarray, *, config: Mod
     if not 0 <= min_weight < 1:
         raise InputError(f"min_weight must be in [0, 1), got {min_weight}")
     frames = tuple(len(FRAME_FLIPS) if s in chosen else 1 for s in range(config.num_scales))
+    try:
+        counts = tuple(int(c) for c in neighbour_counts)
+        inference_nets.check_view_counts(config, sorted(set(chosen)), counts)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
     normal, extras = inference_nets.apply_in_frames(
         variables, patches, config, inference_nets.check_distinct(distinct_points, config),
-        chunk_size, frames, min_weight=float(min_weight), with_logits=with_logits)
+        chunk_size, frames, min_weight=float(min_weight), with_logits=with_logits,
+        neighbour_counts=counts)
     chex.assert_shape(normal, (patches.shape[0], 3))
     return normal, extras
 

@@ -100,10 +100,12 @@ train knn3 --init-from $RUNS/knn2 "${KNN_64_256[@]}"
 #    stage 11"); `--preset fast` turns it off.
 #    The small scale in four PCA frames where the gate gives it more than 0.1 of the weight
 #    (inference.frame_flips = 4, frame_scales = 0, frame_min_weight = 0.1) was chosen on
-#    validation (MODEL_CARD.md, "The small scale's frames where the gate reads it");
-#    `--preset fast` runs one frame.
+#    validation (MODEL_CARD.md, "The small scale's frames where the gate reads it"), and
+#    its frames at 56, 64 and 72 neighbours (inference.frame_neighbours) too (MODEL_CARD.md,
+#    "The small scale at three neighbour counts"); `--preset fast` runs one frame.
 jaxnormals export $RUNS/knn3 -o "$SHIPPED" --set inference.fast_variation=0.004 \
     --set inference.dtype=auto --set inference.share_angle=16 \
     --set inference.filter_neighbours=12 --set inference.frame_flips=4 \
-    --set inference.frame_scales=0 --set inference.frame_min_weight=0.1
+    --set inference.frame_scales=0 --set inference.frame_min_weight=0.1 \
+    --set inference.frame_neighbours=56,64,72
 echo "shipped: $SHIPPED"

@@ -383,3 +383,152 @@ def test_fast_preset_runs_one_frame():
     assert PredictOptions(preset="fast").inference(shipped).frame_flips == 1
     assert PredictOptions(preset="exact").inference(shipped).frame_flips == 4
     assert PredictOptions(settings=["inference.frame_flips=1"]).inference(shipped).frame_flips == 1
+
+
+KNN_CONFIG = tiny_model_config(scales=(0.02, 0.04), pca_frame=True, num_points=32,
+                               neighbourhood="knn", neighbours=(8, 32))
+
+
+def test_nearest_views_are_the_patches_the_sampler_cuts_at_those_counts():
+    """A view of c points cut from the last scale's patch (all of its K nearest points) is
+    the patch of the c nearest points that the sampler cuts from the cloud, to rounding."""
+    from jaxnormals import inference_nets
+    from jaxnormals.sampling import PatchSampler
+
+    points = np.random.default_rng(11).normal(size=(3000, 3)) * [1.0, 0.6, 0.1]
+    centres = np.arange(0, 3000, 97)
+    rng = np.random.default_rng(0)
+    large = PatchSampler.for_model(config_lib.Config(model=KNN_CONFIG), points).patches(
+        centres, rng)[:, 1]
+    views = inference_nets.nearest_views(jnp.asarray(large), (4, 8, 16))
+    for count, view in zip((4, 8, 16), views, strict=True):
+        config = config_lib.Config(model=dataclasses.replace(KNN_CONFIG, neighbours=(count, 32)))
+        cut = PatchSampler.for_model(config, points).patches(centres, rng)[:, 0, :count]
+        assert view.shape == (centres.size, count, 3)
+        by_norm = lambda a: np.take_along_axis(  # noqa: E731
+            np.asarray(a), np.argsort(np.linalg.norm(a, axis=-1), axis=1)[..., None], axis=1)
+        np.testing.assert_allclose(by_norm(view), by_norm(cut), atol=1e-5)
+        np.testing.assert_allclose(np.max(np.linalg.norm(view, axis=-1), axis=1), 1.0,
+                                   atol=1e-6)  # in units of the count's own radius
+    with pytest.raises(ValueError, match="view counts must be in 1..32"):
+        inference_nets.nearest_views(jnp.asarray(large), (33,))
+
+
+def knn_blob_patches(rng, batch, config):
+    """Knn-like patches: each scale's points are the nearest of one blob (the small scale
+    its first neighbours[0] tiled to K), each divided by its farthest point's distance."""
+    blob = blob_patches(rng, batch, dataclasses.replace(config, num_points=config.num_points))
+    large = blob[:, -1]
+    large = large / np.max(np.linalg.norm(large, axis=-1), axis=1)[:, None, None]
+    small = np.asarray(nets_views(large, (config.neighbours[0],))[0])
+    tiled = np.tile(small, (1, config.num_points // config.neighbours[0], 1))
+    return np.stack([tiled, large], axis=1).astype(np.float32)
+
+
+def nets_views(large, counts):
+    from jaxnormals import inference_nets
+
+    return inference_nets.nearest_views(jnp.asarray(large, jnp.float32), counts)
+
+
+def test_frames_at_several_neighbour_counts_are_the_mean_over_views():
+    """frame_neighbours: the first scale at each count (cut from the large patch) in each of
+    the four frames, the large scale in the solver's; each view's gate picks; the picked
+    normals sign-aligned and averaged, and the gate weights averaged over the views."""
+    config = KNN_CONFIG
+    patches = jnp.asarray(knn_blob_patches(np.random.default_rng(12), 16, config))
+    variables = with_balanced_gate(perturbed_variables(config), patches, config)
+    counts = (4, 8, 16)
+    # every view's normal is aligned with the model's own (the own count, solver's frame)
+    reference = np.asarray(nets.apply(variables, patches, config=config)[0])
+    normals, weights = [], []
+    for view in nets_views(patches[:, 1], counts):
+        tiled = jnp.tile(view, (1, config.num_points // view.shape[1], 1))
+        view_patches = jnp.stack([tiled, patches[:, 1]], axis=1)
+        for flip in nets.FRAME_FLIPS:
+            signs = jnp.ones((16, 2, 3), jnp.float32).at[:, 0].set(jnp.asarray(flip))
+            normal, extras = nets.apply(variables, view_patches, config=config,
+                                        frame_signs=signs)
+            normal = np.asarray(normal)
+            normals.append(np.where(np.sum(normal * reference, -1, keepdims=True) < 0,
+                                    -normal, normal))
+            weights.append(np.asarray(extras["scale_weights"]))
+    expected = np.sum(normals, axis=0)
+    expected /= np.linalg.norm(expected, axis=-1, keepdims=True)
+    got, extras = nets.apply_over_frames(variables, patches, config=config, frame_scales=(0,),
+                                         neighbour_counts=counts, distinct_points=(8, 32))
+    assert np.max(angles_deg(got, expected)) < 0.01
+    np.testing.assert_allclose(extras["scale_weights"], np.mean(weights, axis=0), atol=1e-5)
+    frames_only, e_frames = nets.apply_over_frames(variables, patches, config=config,
+                                                   frame_scales=(0,), distinct_points=(8, 32))
+    assert np.max(angles_deg(got, frames_only)) > 0.5  # the other counts change the answer
+    own, e_own = nets.apply_over_frames(variables, patches, config=config, frame_scales=(0,),
+                                        neighbour_counts=(8,), distinct_points=(8, 32))
+    np.testing.assert_array_equal(own, frames_only)  # the own count alone: the frames only
+    # the point logits are the own count's frames' mean
+    np.testing.assert_allclose(extras["point_logits"], e_frames["point_logits"], atol=1e-6)
+    # with min_weight the views run where the frames do; the others keep the model's own
+    small_weight = np.asarray(nets.apply(variables, patches, config=config)[1]
+                              ["scale_weights"])[:, 0]
+    weight = float(np.median(small_weight))
+    gated, _ = nets.apply_over_frames(variables, patches, config=config, frame_scales=(0,),
+                                      neighbour_counts=counts, min_weight=weight,
+                                      distinct_points=(8, 32))
+    plain, _ = nets.apply(variables, patches, config=config, distinct_points=(8, 32))
+    passes = small_weight > weight
+    assert 0 < passes.sum() < passes.size
+    assert np.max(angles_deg(gated[passes], got[passes])) < 0.01
+    assert np.max(angles_deg(gated[~passes], plain[~passes])) < 0.01
+
+
+def test_frame_neighbours_are_checked():
+    base = config_lib.Config(model=KNN_CONFIG)
+
+    def fits(**settings):
+        inference = dataclasses.replace(base.inference, frame_flips=4, **settings)
+        config_lib.validate(dataclasses.replace(base, inference=inference))
+
+    fits(frame_scales=(0,), frame_neighbours=(4, 8, 16))
+    for settings, message in [
+            (dict(frame_scales=(0,), frame_neighbours=(4, 16)), "include the framed scale's own 8"),
+            (dict(frame_scales=(0,), frame_neighbours=(8, 33)), r"in 3..32"),
+            (dict(frame_scales=(), frame_neighbours=(4, 8)), "framed scales before the last"),
+            (dict(frame_scales=(0,), frame_neighbours=(2, 8)), "distinct counts >= 3"),
+            (dict(frame_scales=(0,), frame_neighbours=(8, 8)), "distinct counts >= 3")]:
+        with pytest.raises(ConfigError, match=message):
+            fits(**settings)
+    ball = config_lib.Config(model=CONFIG)
+    with pytest.raises(ConfigError, match="need a knn model"):
+        config_lib.validate(dataclasses.replace(ball, inference=dataclasses.replace(
+            ball.inference, frame_flips=4, frame_scales=(0,), frame_neighbours=(4, 8))))
+    # inert with one frame, as the other frame settings
+    config_lib.validate(dataclasses.replace(base, inference=dataclasses.replace(
+        base.inference, frame_neighbours=(4, 16))))
+    parsed = config_lib.override(base, ["inference.frame_flips=4", "inference.frame_scales=0",
+                                        "inference.frame_neighbours=4,8,16"])
+    assert parsed.inference.frame_neighbours == (4, 8, 16)
+    with pytest.raises(InputError, match="include the framed scale's own 8"):
+        nets.apply_over_frames(perturbed_variables(KNN_CONFIG), jnp.zeros((2, 2, 32, 3)),
+                               config=KNN_CONFIG, frame_scales=(0,), neighbour_counts=(4,))
+
+
+def test_run_network_reads_frame_neighbours():
+    config = config_lib.Config(model=KNN_CONFIG)
+    views = dataclasses.replace(config, inference=dataclasses.replace(
+        config.inference, frame_flips=4, frame_scales=(0,), frame_neighbours=(4, 8, 16)))
+    points = (np.random.default_rng(13).normal(size=(3000, 3)) * [1.0, 0.6, 0.05]
+              ).astype(np.float32)
+    query = np.arange(0, 3000, 50)
+    first = run_network(Model(config, perturbed_variables(KNN_CONFIG)), points, query,
+                        keep_patches=True)
+    variables = with_balanced_gate(perturbed_variables(KNN_CONFIG), jnp.asarray(first.patches),
+                                   KNN_CONFIG)
+    pred = run_network(Model(views, variables), points, query, keep_patches=True)
+    expected, _ = nets.apply_over_frames(variables, jnp.asarray(pred.patches),
+                                         config=KNN_CONFIG, frame_scales=(0,),
+                                         neighbour_counts=(4, 8, 16))
+    assert np.max(angles_deg(pred.normals, expected)) < 0.01
+    frames_only = run_network(Model(views, variables), points, query, frame_neighbours=())
+    assert np.max(angles_deg(pred.normals, frames_only.normals)) > 0.1
+    with pytest.raises(InputError, match="frame_neighbours"):
+        run_network(Model(views, variables), points, query, frame_neighbours=(4, 16))

@@ -338,6 +338,8 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
             fp["frame_scales"] = sorted(int(s) for s in set(settings.frame_scales))
         if settings.frame_min_weight:
             fp["frame_min_weight"] = float(settings.frame_min_weight)
+        if settings.frame_neighbours:
+            fp["frame_neighbours"] = sorted(int(c) for c in settings.frame_neighbours)
     return Method(name=name, predict=predict, fingerprint=fp,
                   scales=tuple(float(s) for s in mc.scales) if len(mc.scales) > 1 else None,
                   plane_classifier=mc.plane_classifier,

@@ -116,14 +116,15 @@ def inference_chunk(model_config) -> int | None:
 @functools.lru_cache(maxsize=16)
 def _forward(model_config, with_logits: bool, distinct_points: tuple[int, ...],
              frame_flips: int = 1, frame_scales: tuple[int, ...] = (),
-             frame_min_weight: float = 0.0):
+             frame_min_weight: float = 0.0, frame_neighbours: tuple[int, ...] = ()):
     """One compiled network per (model config, logits wanted, the patches' distinct point
-    counts, `PatchSampler.distinct_points`, ``inference.frame_flips``, ``frame_scales`` and
-    ``frame_min_weight``): patches -> Prediction."""
+    counts, `PatchSampler.distinct_points`, ``inference.frame_flips``, ``frame_scales``,
+    ``frame_min_weight`` and ``frame_neighbours``): patches -> Prediction."""
     chunk = inference_chunk(model_config)
     if frame_flips == 4:
         network = functools.partial(nets.apply_over_frames, frame_scales=frame_scales or None,
-                                    min_weight=frame_min_weight, with_logits=with_logits)
+                                    min_weight=frame_min_weight, with_logits=with_logits,
+                                    neighbour_counts=frame_neighbours)
     else:
         network = nets.apply
 
@@ -210,7 +211,8 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
                 devices: Sequence[jax.Device] | None = None, dtype: str | None = None,
                 frame_flips: int | None = None,
                 frame_scales: Sequence[int] | None = None,
-                frame_min_weight: float | None = None) -> Prediction:
+                frame_min_weight: float | None = None,
+                frame_neighbours: Sequence[int] | None = None) -> Prediction:
     """Predicts normals at `query_indices` of a cloud (all points when None).
 
     The one network loop of the package: patches are cut block by block (see
@@ -247,6 +249,9 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
       frame_min_weight: with frame_flips = 4, the frames only for patches where the solver
         frame's gate gives the frame scales more than this weight (0: every patch), or None
         for the model's ``inference.frame_min_weight``.
+      frame_neighbours: with frame_flips = 4, the neighbour counts (the frame scales' own
+        among them) at which the frame scales run in each frame (empty: the own count
+        only), or None for the model's ``inference.frame_neighbours``.
     Returns:
       a `Prediction` of NumPy arrays.
     Raises:
@@ -276,17 +281,21 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
                                           if frame_scales is None else frame_scales))
     frame_min_weight = float(model.config.inference.frame_min_weight
                              if frame_min_weight is None else frame_min_weight)
+    frame_neighbours = tuple(int(c) for c in (model.config.inference.frame_neighbours
+                                              if frame_neighbours is None else frame_neighbours))
     try:
         settings = dataclasses.replace(model.config.inference, frame_flips=frame_flips,
                                        frame_scales=frame_scales,
-                                       frame_min_weight=frame_min_weight)
+                                       frame_min_weight=frame_min_weight,
+                                       frame_neighbours=frame_neighbours)
         validate_inference(settings)
         check_inference_fits(settings, mc)
     except ConfigError as exc:
         raise InputError(str(exc), path=name) from None
     forward = _forward(mc, with_plane, sampler.distinct_points, frame_flips,
                        tuple(sorted(set(frame_scales))) if frame_flips == 4 else (),
-                       frame_min_weight if frame_flips == 4 else 0.0)
+                       frame_min_weight if frame_flips == 4 else 0.0,
+                       tuple(sorted(frame_neighbours)) if frame_flips == 4 else ())
     rows, replicated = _placement(jax.local_devices() if devices is None else devices)
     if rows is not None:
         batch_size = -(-batch_size // rows.mesh.size) * rows.mesh.size
