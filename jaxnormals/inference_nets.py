@@ -334,8 +334,9 @@ def apply_in_frames(variables: Variables, patches: jnp.ndarray, config: ModelCon
                 rows = jnp.concatenate([view] * len(flips))
                 views = {s: scale_net(s, rows, every) for s in framed}
                 terms.append(picked(first, views, len(flips), first_normal, False))
-        return tuple([functools.reduce(jnp.add, [t[i] for t in terms]) for i in range(2)]
-                     + ([terms[0][2]] if with_logits else []))
+        normals = functools.reduce(jnp.add, [t[0] for t in terms])
+        weights = functools.reduce(jnp.add, [t[1] for t in terms])
+        return (normals, weights) + ((terms[0][2],) if with_logits else ())
 
     def run(x: jnp.ndarray):
         first = _stacked([in_frame(x, s, 0) for s in range(config.num_scales)])
