@@ -325,7 +325,8 @@ def apply_in_frames(variables: Variables, patches: jnp.ndarray, config: ModelCon
         batch = x.shape[0]
         later = flips[1:]
         signs = jnp.repeat(later, batch, axis=0)
-        own = {s: _on_distinct(scale_net, s, jnp.concatenate([x[:, s]] * len(later)),
+        own = {s: _on_distinct(scale_net, s,
+                               jnp.concatenate([x[:, s, :distinct[s]]] * len(later)),
                                distinct[s], k, signs) for s in framed}
         terms = [picked(first, own, len(later), first_normal, with_logits)]
         if other_counts:

@@ -30,7 +30,7 @@ import numpy as np
 
 from jaxnormals import inference_nets, pooling
 from jaxnormals.config import ModelConfig
-from jaxnormals.errors import InputError
+from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.geometry import normalize, pca_frame, quaternion_to_matrix, weighted_plane_normal
 from jaxnormals.precision import bf16_dot_general
 
@@ -496,15 +496,13 @@ def apply_over_frames(variables: Variables, patches: jnp.ndarray, *, config: Mod
     if not 0 <= min_weight < 1:
         raise InputError(f"min_weight must be in [0, 1), got {min_weight}")
     frames = tuple(len(FRAME_FLIPS) if s in chosen else 1 for s in range(config.num_scales))
-    try:
-        counts = tuple(int(c) for c in neighbour_counts)
-        inference_nets.check_view_counts(config, sorted(set(chosen)), counts)
-    except ValueError as exc:
+    try:  # apply_in_frames checks the counts against the model (config.check_view_counts)
+        normal, extras = inference_nets.apply_in_frames(
+            variables, patches, config, inference_nets.check_distinct(distinct_points, config),
+            chunk_size, frames, min_weight=float(min_weight), with_logits=with_logits,
+            neighbour_counts=tuple(int(c) for c in neighbour_counts))
+    except ConfigError as exc:
         raise InputError(str(exc)) from None
-    normal, extras = inference_nets.apply_in_frames(
-        variables, patches, config, inference_nets.check_distinct(distinct_points, config),
-        chunk_size, frames, min_weight=float(min_weight), with_logits=with_logits,
-        neighbour_counts=counts)
     chex.assert_shape(normal, (patches.shape[0], 3))
     return normal, extras
 
