@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from jaxnormals.inference import resolve_model
-from jaxnormals.inference.prediction import _forward
+from jaxnormals.inference.prediction import FrameKey, _forward
 from jaxnormals.options import DEFAULT_BATCH_SIZE
 from jaxnormals.sampling import tree_order
 
@@ -53,10 +53,10 @@ def main() -> None:
     model = resolve_model(args.ckpt)
     mc = model.config.model
     counts = tuple(int(c) for c in args.neighbours.split(",") if c)
-    variants = {"one frame": (1, (), 0.0), "small scale x4": (4, (0,), 0.0),
-                f"small scale x4 where > {args.min_weight:g}": (4, (0,), args.min_weight)}
+    variants = {"one frame": FrameKey(), "small scale x4": FrameKey(4, (0,)),
+                f"small scale x4 where > {args.min_weight:g}": FrameKey(4, (0,), args.min_weight)}
     if counts:
-        variants[f"small scale x4 at {args.neighbours} where > {args.min_weight:g}"] = (
+        variants[f"small scale x4 at {args.neighbours} where > {args.min_weight:g}"] = FrameKey(
             4, (0,), args.min_weight, counts)
     rng = np.random.default_rng(0)
     for noise in (float(x) for x in args.noise.split(",")):
@@ -67,7 +67,7 @@ def main() -> None:
         batches = [jax.device_put(sampler.patches(query[i:i + args.batch_size],
                                                   np.random.default_rng(0)))
                    for i in range(0, query.size, args.batch_size)]
-        forwards = {name: _forward(mc, False, sampler.distinct_points, *v)
+        forwards = {name: _forward(mc, False, sampler.distinct_points, v)
                     for name, v in variants.items()}
         for forward in forwards.values():  # compile outside the timed rounds
             jax.block_until_ready(forward(model.variables, batches[0]))

@@ -31,6 +31,7 @@ validationset_whitenoise.txt [--ckpt default] [--other NAME=RUN ...] [--points 1
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
@@ -120,8 +121,9 @@ def cloud_variants(model, others, cloud, args) -> dict[str, np.ndarray]:
     if args.first_scale_frames:
         frame_variants["frames, first scale"] = (0,)
     for label, scales in frame_variants.items():
-        pred4 = run_network(model, cloud.points, needed, name=cloud.name, frame_flips=4,
-                            frame_scales=scales)
+        settings = dataclasses.replace(model.config.inference, frame_flips=4,
+                                       frame_scales=scales)
+        pred4 = run_network(model, cloud.points, needed, name=cloud.name, settings=settings)
         field4 = pred4.normals[inverse]
         out[label] = field4[:, 0]
         large4 = filtering.filter_weight(pred4.scale_weights)[inverse[:, 0]]

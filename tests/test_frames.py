@@ -28,6 +28,11 @@ def perturbed_variables(config, seed=0, scale=0.3):
     return dict(variables, params=jax.tree.unflatten(tree, noisy))
 
 
+def inference(model, **fields):
+    """The model's inference settings with `fields` replaced (run_network's `settings`)."""
+    return dataclasses.replace(model.config.inference, **fields)
+
+
 def blob_patches(rng, batch, config):
     """(B, S, K, 3) anisotropic point blobs (axis spreads 0.5, 0.25, 0.06) in random
     orientations: PCA frames well defined up to the axes' signs."""
@@ -166,7 +171,7 @@ def test_the_prediction_pipeline_reads_frame_flips_from_its_settings():
     four = estimate_normals(points, model=model, preset="exact",
                             settings=["inference.frame_flips=4"])
     one = estimate_normals(points, model=model, preset="exact")
-    expected = run_network(model, points, frame_flips=4).normals
+    expected = run_network(model, points, settings=inference(model, frame_flips=4)).normals
     assert np.max(angles_deg(four, expected)) < 0.01
     assert np.max(angles_deg(one, expected)) > 0.5
 
@@ -175,10 +180,11 @@ def test_run_network_refuses_four_frames_without_pca_frames(tiny):
     from jaxnormals.errors import InputError
 
     points = np.random.default_rng(6).normal(size=(200, 3)).astype(np.float32)
-    with pytest.raises(InputError, match="frame_flips must be 1, or 4 for a model with PCA"):
-        run_network(tiny, points, np.arange(5), frame_flips=4, name="cloud.xyz")
+    with pytest.raises(InputError, match=r"cloud\.xyz.*frame_flips = 4 needs model\.pca_frame"):
+        run_network(tiny, points, np.arange(5), settings=inference(tiny, frame_flips=4),
+                    name="cloud.xyz")
     with pytest.raises(InputError, match="got 2"):
-        run_network(tiny, points, np.arange(5), frame_flips=2)
+        run_network(tiny, points, np.arange(5), settings=inference(tiny, frame_flips=2))
 
 
 def manual_mean_over_small_frames(variables, patches, config):
@@ -222,11 +228,13 @@ def test_run_network_reads_frame_scales():
     pred = run_network(Model(small, variables), points, query, keep_patches=True)
     expected = manual_mean_over_small_frames(variables, jnp.asarray(pred.patches), CONFIG)
     assert np.max(angles_deg(pred.normals, expected)) < 0.01
-    everywhere = run_network(Model(small, variables), points, query, frame_scales=())
+    everywhere = run_network(Model(small, variables), points, query,
+                             settings=dataclasses.replace(small.inference, frame_scales=()))
     expected_all, _ = nets.apply_over_frames(variables, jnp.asarray(pred.patches), config=CONFIG)
     assert np.max(angles_deg(everywhere.normals, expected_all)) < 0.01
     with pytest.raises(InputError, match="frame_scales must name scales"):
-        run_network(Model(small, variables), points, query, frame_scales=(3,))
+        run_network(Model(small, variables), points, query,
+                    settings=dataclasses.replace(small.inference, frame_scales=(3,)))
 
 
 def test_frame_scales_are_checked():
@@ -355,24 +363,26 @@ def test_run_network_reads_frame_min_weight_and_one_frame_turns_frames_off():
                                    CONFIG)
     model = Model(gated, variables)
     plain = run_network(Model(config, variables), points, query)
-    everywhere = run_network(model, points, query, frame_min_weight=0.0)
+    everywhere = run_network(model, points, query,
+                             settings=inference(model, frame_min_weight=0.0))
     assert np.max(angles_deg(everywhere.normals, plain.normals)) > 0.5
     weight = float(np.median(plain.scale_weights[:, 0]))
     passing = plain.scale_weights[:, 0] > weight
     assert 0 < passing.sum() < passing.size
-    half = run_network(model, points, query, frame_min_weight=weight)
+    half = run_network(model, points, query, settings=inference(model, frame_min_weight=weight))
     # other batches gather other patches beside each one: the same normals, to rounding
     # (one frame differs by 1.7e-6 here between these batch sizes)
-    np.testing.assert_allclose(run_network(model, points, query, frame_min_weight=weight,
-                                           batch_size=5).normals, half.normals, atol=1e-5)
+    small_batches = run_network(model, points, query, batch_size=5,
+                                settings=inference(model, frame_min_weight=weight))
+    np.testing.assert_allclose(small_batches.normals, half.normals, atol=1e-5)
     assert np.max(angles_deg(half.normals[~passing], plain.normals[~passing])) < 0.01
     assert np.max(angles_deg(half.normals[passing], everywhere.normals[passing])) < 0.01
     none_pass = run_network(model, points, query)  # the model's 0.999
     assert np.max(angles_deg(none_pass.normals, plain.normals)) < 0.01
-    one_frame = run_network(model, points, query, frame_flips=1)
+    one_frame = run_network(model, points, query, settings=inference(model, frame_flips=1))
     np.testing.assert_allclose(one_frame.normals, plain.normals, atol=1e-6)
     with pytest.raises(InputError, match="frame_min_weight must be in"):
-        run_network(model, points, query, frame_min_weight=2.0)
+        run_network(model, points, query, settings=inference(model, frame_min_weight=2.0))
 
 
 def test_fast_preset_runs_one_frame():
@@ -528,7 +538,22 @@ def test_run_network_reads_frame_neighbours():
                                          config=KNN_CONFIG, frame_scales=(0,),
                                          neighbour_counts=(4, 8, 16))
     assert np.max(angles_deg(pred.normals, expected)) < 0.01
-    frames_only = run_network(Model(views, variables), points, query, frame_neighbours=())
+    frames_only = run_network(Model(views, variables), points, query,
+                              settings=dataclasses.replace(views.inference, frame_neighbours=()))
     assert np.max(angles_deg(pred.normals, frames_only.normals)) > 0.1
     with pytest.raises(InputError, match="frame_neighbours"):
-        run_network(Model(views, variables), points, query, frame_neighbours=(4, 16))
+        run_network(Model(views, variables), points, query,
+                    settings=dataclasses.replace(views.inference, frame_neighbours=(4, 16)))
+
+
+def test_frame_key_is_canonical():
+    from jaxnormals.inference.prediction import FrameKey
+
+    settings = config_lib.InferenceConfig()
+    one = FrameKey.of(dataclasses.replace(settings, frame_flips=1, frame_scales=(1, 0),
+                                          frame_min_weight=0.3, frame_neighbours=(72, 56)))
+    assert one == FrameKey()  # one frame: the other settings do not change the network
+    four = FrameKey.of(dataclasses.replace(settings, frame_flips=4, frame_scales=(1, 0),
+                                           frame_min_weight=0.3, frame_neighbours=(72, 64, 56)))
+    assert four == FrameKey(4, (0, 1), 0.3, (56, 64, 72))
+    assert hash(four) == hash(FrameKey(4, (0, 1), 0.3, (56, 64, 72)))

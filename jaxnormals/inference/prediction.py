@@ -31,7 +31,12 @@ from tqdm.auto import tqdm
 
 from jaxnormals import baselines, nets
 from jaxnormals.checks import check_indices, check_int
-from jaxnormals.config import INFERENCE_DTYPES, check_inference_fits, validate_inference
+from jaxnormals.config import (
+    INFERENCE_DTYPES,
+    InferenceConfig,
+    check_inference_fits,
+    validate_inference,
+)
 from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.inference.models import Model
 from jaxnormals.options import DEFAULT_BATCH_SIZE
@@ -113,18 +118,37 @@ def inference_chunk(model_config) -> int | None:
     return INFERENCE_CHUNK if widest >= CHUNK_FROM_WIDTH else None
 
 
+@dataclasses.dataclass(frozen=True)
+class FrameKey:
+    """The frame settings a compiled network depends on, in canonical form (hashable:
+    part of `_forward`'s cache key). One frame: every other field at its default."""
+
+    flips: int = 1
+    scales: tuple[int, ...] = ()
+    min_weight: float = 0.0
+    neighbours: tuple[int, ...] = ()
+
+    @classmethod
+    def of(cls, settings: InferenceConfig) -> FrameKey:
+        """The key of ``settings.frame_flips``, ``frame_scales``, ``frame_min_weight`` and
+        ``frame_neighbours`` (scales and counts sorted, duplicates dropped)."""
+        if settings.frame_flips != 4:
+            return cls(flips=int(settings.frame_flips))
+        return cls(flips=4, scales=tuple(sorted({int(s) for s in settings.frame_scales})),
+                   min_weight=float(settings.frame_min_weight),
+                   neighbours=tuple(sorted({int(c) for c in settings.frame_neighbours})))
+
+
 @functools.lru_cache(maxsize=16)
 def _forward(model_config, with_logits: bool, distinct_points: tuple[int, ...],
-             frame_flips: int = 1, frame_scales: tuple[int, ...] = (),
-             frame_min_weight: float = 0.0, frame_neighbours: tuple[int, ...] = ()):
+             frames: FrameKey = FrameKey()):
     """One compiled network per (model config, logits wanted, the patches' distinct point
-    counts, `PatchSampler.distinct_points`, ``inference.frame_flips``, ``frame_scales``,
-    ``frame_min_weight`` and ``frame_neighbours``): patches -> Prediction."""
+    counts, `PatchSampler.distinct_points`, the frame settings): patches -> Prediction."""
     chunk = inference_chunk(model_config)
-    if frame_flips == 4:
-        network = functools.partial(nets.apply_over_frames, frame_scales=frame_scales or None,
-                                    min_weight=frame_min_weight, with_logits=with_logits,
-                                    neighbour_counts=frame_neighbours)
+    if frames.flips == 4:
+        network = functools.partial(nets.apply_over_frames, frame_scales=frames.scales or None,
+                                    min_weight=frames.min_weight, with_logits=with_logits,
+                                    neighbour_counts=frames.neighbours)
     else:
         network = nets.apply
 
@@ -208,11 +232,8 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
                 seed: int = 0, keep_patches: bool = False, progress: bool | tqdm = False,
                 name: str | None = None, block_start: int = 0,
                 sampler: PatchSampler | None = None,
-                devices: Sequence[jax.Device] | None = None, dtype: str | None = None,
-                frame_flips: int | None = None,
-                frame_scales: Sequence[int] | None = None,
-                frame_min_weight: float | None = None,
-                frame_neighbours: Sequence[int] | None = None) -> Prediction:
+                devices: Sequence[jax.Device] | None = None,
+                settings: InferenceConfig | None = None) -> Prediction:
     """Predicts normals at `query_indices` of a cloud (all points when None).
 
     The one network loop of the package: patches are cut block by block (see
@@ -239,19 +260,13 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
         calls; built when None.
       devices: the devices each batch is split over (default ``jax.local_devices()``);
         `batch_size` is rounded up to a multiple of their number.
-      dtype: the network's compute dtype (see `compute_dtype`), or None for the model's
-        ``inference.dtype``.
-      frame_flips: 1 (each patch in its solver's PCA frame) or 4 (the mean over its four
-        right-handed frames, `nets.apply_over_frames`: 4x the work), or None for the
-        model's ``inference.frame_flips``.
-      frame_scales: the scales that frame_flips = 4 puts in four frames (empty: all), or
-        None for the model's ``inference.frame_scales``.
-      frame_min_weight: with frame_flips = 4, the frames only for patches where the solver
-        frame's gate gives the frame scales more than this weight (0: every patch), or None
-        for the model's ``inference.frame_min_weight``.
-      frame_neighbours: with frame_flips = 4, the neighbour counts (the frame scales' own
-        among them) at which the frame scales run in each frame (empty: the own count
-        only), or None for the model's ``inference.frame_neighbours``.
+      settings: the inference settings, of which the network reads ``dtype`` (its compute
+        dtype, see `compute_dtype`) and the ``frame_*`` fields (``frame_flips`` 4: the
+        mean over each patch's four right-handed PCA frames, `nets.apply_over_frames`, of
+        the scales ``frame_scales`` names, where the solver frame's gate gives them more
+        than ``frame_min_weight``, at each of ``frame_neighbours``); None: the model's
+        ``config.inference``. Build one with ``dataclasses.replace`` of that, or
+        `PredictOptions.inference` (the prediction stages pass theirs).
     Returns:
       a `Prediction` of NumPy arrays.
     Raises:
@@ -260,8 +275,8 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
     batch_size = check_int(batch_size, "batch_size", 1, name=name)
     seed = check_int(seed, "seed", 0, name=name)
     block_start = check_int(block_start, "block_start", 0, name=name)
-    mc = model.config.model
-    mc = dataclasses.replace(mc, dtype=compute_dtype(model, dtype))
+    settings = model.config.inference if settings is None else settings
+    mc = dataclasses.replace(model.config.model, dtype=compute_dtype(model, settings.dtype))
     with_plane = normals is not None
     if sampler is None:
         sampler = model.sampler(points, normals, name=name)
@@ -273,29 +288,12 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
     n = sampler.num_cloud_points
     query = np.arange(n) if query_indices is None else check_indices(
         query_indices, n, what="query_indices", allow_empty=False, name=name)
-    frame_flips = model.config.inference.frame_flips if frame_flips is None else frame_flips
-    if frame_flips not in (1, 4) or (frame_flips == 4 and not mc.pca_frame):
-        raise InputError(f"frame_flips must be 1, or 4 for a model with PCA frames "
-                         f"(pca_frame = {mc.pca_frame}), got {frame_flips!r}", path=name)
-    frame_scales = tuple(int(s) for s in (model.config.inference.frame_scales
-                                          if frame_scales is None else frame_scales))
-    frame_min_weight = float(model.config.inference.frame_min_weight
-                             if frame_min_weight is None else frame_min_weight)
-    frame_neighbours = tuple(int(c) for c in (model.config.inference.frame_neighbours
-                                              if frame_neighbours is None else frame_neighbours))
     try:
-        settings = dataclasses.replace(model.config.inference, frame_flips=frame_flips,
-                                       frame_scales=frame_scales,
-                                       frame_min_weight=frame_min_weight,
-                                       frame_neighbours=frame_neighbours)
         validate_inference(settings)
         check_inference_fits(settings, mc)
     except ConfigError as exc:
         raise InputError(str(exc), path=name) from None
-    forward = _forward(mc, with_plane, sampler.distinct_points, frame_flips,
-                       tuple(sorted(set(frame_scales))) if frame_flips == 4 else (),
-                       frame_min_weight if frame_flips == 4 else 0.0,
-                       tuple(sorted(frame_neighbours)) if frame_flips == 4 else ())
+    forward = _forward(mc, with_plane, sampler.distinct_points, FrameKey.of(settings))
     rows, replicated = _placement(jax.local_devices() if devices is None else devices)
     if rows is not None:
         batch_size = -(-batch_size // rows.mesh.size) * rows.mesh.size

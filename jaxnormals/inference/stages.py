@@ -155,10 +155,7 @@ class _Run:
                 batch_size=self.options.batch_size, seed=self.options.seed,
                 progress=False if self.split else self.bar, name=label,
                 block_start=start // BLOCK, sampler=self.sampler,
-                dtype=self.settings.dtype, frame_flips=self.settings.frame_flips,
-                frame_scales=self.settings.frame_scales,
-                frame_min_weight=self.settings.frame_min_weight,
-                frame_neighbours=self.settings.frame_neighbours)
+                settings=self.settings)
             mine[part - first] = pred.normals
             weight[part - first] = filtering.filter_weight(pred.scale_weights)
         if self.split:
