@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dtype", choices=INFERENCE_DTYPES, default=None,
                    help="the network's compute dtype (default: the model's)")
     p.add_argument("--batch-size", type=flags.positive_int, default=options.DEFAULT_BATCH_SIZE,
-                   help="patches per network call")
+                   help="patches per network call on each device")
     p.add_argument("--seed", type=flags.non_negative_int, default=0,
                    help="seed of the random patch subsets")
     p.add_argument("--set", action="append", default=[], dest="settings",

@@ -12,7 +12,7 @@ same names, and both build one `PredictOptions`, checked once when it is made:
     orient          none, consistent (MST propagation), a point (x, y, z) to face, or sensor
                     (each point toward its scan's sensor; files that record one)
     dtype           the network's compute dtype (None: the model's inference.dtype)
-    batch_size      patches per network call
+    batch_size      patches per network call on each device
     seed            seed of the random patch subsets
     settings        expert settings, ``inference.FIELD=VALUE`` (config.InferenceConfig)
 
@@ -212,7 +212,8 @@ class PredictOptions:
       orient: an `Orientation`.
       dtype: the network's compute dtype, one of config.INFERENCE_DTYPES, or None for the
         model's ``inference.dtype``.
-      batch_size: patches per network call (>= 1; does not change the result).
+      batch_size: patches per network call on each device (>= 1; does not change the
+        result).
       seed: seed of the random patch subsets (>= 0).
       settings: expert settings, ``inference.FIELD=VALUE`` strings (config.InferenceConfig),
         applied after the preset.

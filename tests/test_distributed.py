@@ -150,9 +150,10 @@ def test_train_batches_rows_of_shards_rebuild_the_sharded_batch():
 
 
 def test_prediction_splits_each_batch_over_local_devices(tmp_path):
-    """Two local devices give one device's normals within float32 rounding: the per-device
-    matmuls are half as tall, which may change XLA's summation blocking (bit-identical on
-    the shipped models, whose calls are chunked 8 patches at a time anyway)."""
+    """Two local devices give one device's outputs bit for bit: `batch_size` is per device,
+    so each device runs the one-device program on batches of the same shape. (Half-height
+    batches would not: XLA's CPU kernels may block a sum differently for a shorter matrix,
+    which changed the normals by 9e-7 on an AMD EPYC with AVX512.)"""
     script = f"""
 import json, sys, jax, numpy as np
 sys.path.insert(0, {str(ROOT)!r})
@@ -163,9 +164,8 @@ model = random_model(load_preset({str(CONFIGS / 'tiny.py')!r}), seed=0)
 points = unit_sphere(600)
 both = run_network(model, points, batch_size=30)
 one = run_network(model, points, batch_size=30, devices=jax.local_devices()[:1])
-print(json.dumps({{"devices": len(jax.local_devices()),
-                   "diff": float(np.abs(both.normals - one.normals).max()),
-                   "same_scale": bool((both.selected_scale == one.selected_scale).all())}}))
+same = jax.tree.leaves(jax.tree.map(np.array_equal, both, one))
+print(json.dumps({{"devices": len(jax.local_devices()), "same": all(same) and len(same) > 2}}))
 """
     proc = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True,
                           text=True, timeout=TIMEOUT_S,
@@ -173,7 +173,7 @@ print(json.dumps({{"devices": len(jax.local_devices()),
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result["devices"] == 2
-    assert result["diff"] < 1e-5 and result["same_scale"]
+    assert result["same"]
 
 
 # --- two processes ----------------------------------------------------------------------
@@ -277,8 +277,11 @@ def test_two_processes_train_as_one_process(tmp_path):
     computes the same bits; every cross-device reduction (the gradient mean, BatchNorm's batch
     statistics) then adds two per-device partials, and a + b == b + a in IEEE arithmetic, so
     the reduction's order cannot change the result either. No tolerance is needed, and none is
-    CPU-dependent. (One device against two is a different blocking of every sum; that step is
-    checked to rounding in test_training's one-against-two-devices test.)
+    CPU-dependent. Validation runs in each process on its own devices (one here, two in the
+    single process): `run_network`'s batches are per device, so every device runs the same
+    program on the same rows and the RMSE is exact too. (One device against two in training
+    is a different blocking of every sum; that step is checked to rounding in
+    test_training's one-against-two-devices test.)
     """
     data = write_pcpnet(tmp_path / "data")
     # 2 shapes x 32 patches / 16 = 4 steps, then validation and the checkpoints.

@@ -9,8 +9,12 @@ split (see `block_batches`); knn patches depend on (seed, the point) alone, so t
 in the cKDTree's spatial order (`tree_order`, faster) and the rows put back.
 
 Devices: each network call is split over `jax.local_devices()` (a 1-D mesh, the batch on
-its "data" axis, the weights replicated), so one process uses every local GPU or CPU device;
-each patch's normal is computed alone, so the split does not change it.
+its "data" axis, the weights replicated), so one process uses every local GPU or CPU device.
+`batch_size` is per device: every device runs the same program on batches of the same shape
+whatever their number, and each patch's normal is computed alone, so a query gives the same
+bits on one device as on several, in one process or across processes. (Splitting one batch
+over more devices would not: XLA's CPU kernels may block a sum differently for a shorter
+matrix, a rounding-level change that depends on the CPU.)
 
 Memory: the cloud and its cKDTree (O(N)), the (M, ...) outputs, and O(batch_size * S * K)
 of patches in flight; nothing of size N * K is ever allocated.
@@ -247,7 +251,7 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
       query_indices: (M,) int indices of the points to estimate, or None for all.
       normals: (N, 3) ground-truth normals; when given, main-plane logits and LPFC labels
         are returned too.
-      batch_size: patches per network call (>= 1).
+      batch_size: patches per device per network call (>= 1).
       seed: seed of the random patch subsets (>= 0).
       keep_patches: also return the (M, S, K, 3) patches (for pictures: M small).
       progress: show a progress bar with points/s; or a tqdm bar to advance (left open,
@@ -258,8 +262,8 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
         of the whole query.
       sampler: ``model.sampler(points, normals)`` made earlier, to reuse its trees across
         calls; built when None.
-      devices: the devices each batch is split over (default ``jax.local_devices()``);
-        `batch_size` is rounded up to a multiple of their number.
+      devices: the devices each call is split over (default ``jax.local_devices()``), each
+        taking `batch_size` patches.
       settings: the inference settings, of which the network reads ``dtype`` (its compute
         dtype, see `compute_dtype`) and the ``frame_*`` fields (``frame_flips`` 4: the
         mean over each patch's four right-handed PCA frames, `nets.apply_over_frames`, of
@@ -296,7 +300,7 @@ def run_network(model: Model, points: np.ndarray, query_indices: np.ndarray | No
     forward = _forward(mc, with_plane, sampler.distinct_points, FrameKey.of(settings))
     rows, replicated = _placement(jax.local_devices() if devices is None else devices)
     if rows is not None:
-        batch_size = -(-batch_size // rows.mesh.size) * rows.mesh.size
+        batch_size *= rows.mesh.size
     variables = jax.device_put(model.variables, replicated)
     # A knn patch depends on (seed, its centre) alone: cut the patches in the tree's
     # spatial order (faster neighbour queries and gathers, `tree_order`), then put the rows
