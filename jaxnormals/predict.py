@@ -162,8 +162,8 @@ class FilesReport:
 
 
 def _expand(inputs: Sequence[str | os.PathLike], report: FilesReport) -> tuple[list[Path], bool]:
-    """The files to predict (a folder: its files, sorted, those that are not point clouds by
-    extension skipped into `report`); and whether a folder was given."""
+    """The files to predict (a folder: its files, sorted, those that are not point clouds,
+    `io.not_a_cloud`, skipped into `report`); and whether a folder was given."""
     files: list[Path] = []
     folder_given = False
     for item in inputs:
@@ -173,13 +173,15 @@ def _expand(inputs: Sequence[str | os.PathLike], report: FilesReport) -> tuple[l
             continue
         folder_given = True
         found = sorted(p for p in path.iterdir() if p.is_file() and not p.name.startswith("."))
-        clouds = [p for p in found if p.suffix.lower() in io.CLOUD_EXTENSIONS]
-        report.skipped += [(str(p), f"not a point cloud file (extension "
-                                    f"'{p.suffix or '(none)'}')") for p in found
-                           if p.suffix.lower() not in io.CLOUD_EXTENSIONS]
+        reasons = [io.not_a_cloud(p) for p in found]
+        clouds = [p for p, why in zip(found, reasons, strict=True) if why is None]
+        report.skipped += [(str(p), why) for p, why in zip(found, reasons, strict=True)
+                           if why is not None]
         if not clouds:
+            seen = "".join(f"; {p.name}: {why}"
+                           for p, why in list(zip(found, reasons, strict=True))[:3])
             raise InputError(f"no point cloud file in this folder (looked for "
-                             f"{', '.join(io.CLOUD_EXTENSIONS)})", path=path)
+                             f"{', '.join(io.CLOUD_EXTENSIONS)}){seen}", path=path)
         files += clouds
     return files, folder_given
 
@@ -210,8 +212,9 @@ def write_normals(inputs: Sequence[str | os.PathLike], output: str | os.PathLike
     Every path and choice is checked first (`io.plan_outputs`: inputs exist and are
     readable formats, outputs writable and never an input), then the model is loaded once,
     then each cloud is read, predicted, oriented and written in turn. The files of a folder
-    that are not point clouds by extension are skipped; a cloud that fails (unreadable,
-    invalid, unwritable) is reported and the others go on.
+    that are not point clouds (by extension, or text with no row of coordinates:
+    `io.not_a_cloud`) are skipped; a cloud that fails (unreadable, invalid, unwritable) is
+    reported and the others go on.
 
     Several processes (`distributed.initialize` first; every process calls this with the
     same arguments): with at least as many clouds as processes, the clouds are shared out

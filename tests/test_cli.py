@@ -117,6 +117,9 @@ def _ply_without_xyz(path: Path) -> None:
     (lambda d: None, ["c.xyz", "-o", "o.e57"], r"writing \.e57 is not supported"),
     (lambda d: None, ["c.xyz", "c.xyz", "-o", "out"], r"c\.xyz and c\.xyz would both be"),
     (lambda d: (d / "empty").mkdir(), ["empty", "-o", "out"], r"empty: no point cloud file"),
+    (lambda d: (d / "notes").mkdir() or (d / "notes" / "README.txt").write_text("Station 3\n"),
+     ["notes", "-o", "out"], r"notes: no point cloud file .*; README\.txt: not a point cloud "
+     r"file \(text with no line of three numbers"),
     (lambda d: None, ["c.xyz", "-o", "o.xyz", "--columns", "x,y,q"], r"name no z column"),
     (lambda d: _ply_without_xyz(d / "a.ply"), ["a.ply", "-o", "o.ply", "--columns", "x,y,z"],
      r"--columns names the columns of text and \.npy files"),
@@ -376,6 +379,7 @@ def test_many_files_and_a_folder_load_the_model_once(tmp_path, model_dir, cloud,
     np.savetxt(tmp_path / "folder" / "a.xyz", cloud)
     np.save(tmp_path / "folder" / "b.npy", cloud[::2])
     (tmp_path / "folder" / "notes.md").write_text("not a cloud")
+    (tmp_path / "folder" / "README.txt").write_text("Scanned 2026-12-20, station 3.\n")
     _coloured_mesh_ply(tmp_path / "c.ply", cloud.astype(np.float64))
     from jaxnormals.inference import models
 
@@ -388,7 +392,9 @@ def test_many_files_and_a_folder_load_the_model_once(tmp_path, model_dir, cloud,
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.xyz", "b.npy", "c.ply"]
     out = capsys.readouterr().out
     assert f"skipped: {tmp_path / 'folder' / 'notes.md'}: not a point cloud file" in out
-    assert "3 written, 1 skipped, 0 failed" in out
+    assert (f"skipped: {tmp_path / 'folder' / 'README.txt'}: not a point cloud file (text "
+            "with no line of three numbers") in out
+    assert "3 written, 2 skipped, 0 failed" in out
     printed = [line for line in out.splitlines() if "points, model" in line]
     assert [line.split(":")[0] for line in printed] == [
         str(tmp_path / "out" / n) for n in ("c.ply", "a.xyz", "b.npy")]
@@ -470,6 +476,7 @@ def test_a_folder_keeps_going_past_a_bad_file(tmp_path, model_dir, cloud, capsys
     folder = tmp_path / "scans"
     folder.mkdir()
     np.savetxt(folder / "a.xyz", cloud)
+    (folder / "b_bad.txt").write_text("0 0 0\n1 0 0\n1 one 0\n")  # a cloud, broken
     (folder / "b_notes.txt").write_text("these are notes, not numbers\n")
     np.savetxt(folder / "c.xyz", cloud[::2])
     (folder / "readme.md").write_text("hello")
@@ -478,8 +485,9 @@ def test_a_folder_keeps_going_past_a_bad_file(tmp_path, model_dir, cloud, capsys
     assert code == 2
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.xyz", "c.xyz"]
     err = capsys.readouterr().err
-    assert f"error: {folder / 'b_notes.txt'}" in err and "Traceback" not in err
-    assert "2 written, 1 skipped, 1 failed" in err
+    assert f"error: {folder / 'b_bad.txt'}:3:" in err and "Traceback" not in err
+    assert f"error: {folder / 'b_notes.txt'}" not in err
+    assert "2 written, 2 skipped, 1 failed" in err
     model = predict.resolve_model(model_dir)
     np.testing.assert_allclose(io.read_cloud(tmp_path / "out" / "c.xyz").normals,
                                _normals(model, io.read_cloud(folder / "c.xyz").points),
@@ -563,8 +571,8 @@ def test_nan_and_zero_input_normals_are_replaced(tmp_path, model_dir, cloud):
 
 def test_a_folder_with_a_note_a_corrupt_file_and_two_clouds(tmp_path, model_dir, cloud,
                                                             capsys):
-    """Both good clouds are written (a .pcd among them), the note and the corrupt file are
-    named, and the status is non-zero."""
+    """Both good clouds are written (a .pcd among them), the note is skipped (`-q` leaves
+    out the line that names it) and the corrupt file fails, named: the status is non-zero."""
     pypcd4 = pytest.importorskip("pypcd4")
     folder = tmp_path / "scans"
     folder.mkdir()
@@ -577,8 +585,8 @@ def test_a_folder_with_a_note_a_corrupt_file_and_two_clouds(tmp_path, model_dir,
     assert code != 0
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["bunny.pcd", "n10.xyz"]
     err = capsys.readouterr().err
-    assert str(folder / "notes.txt") in err and str(folder / "broken.ply") in err
-    assert "2 written" in err and "2 failed" in err and "Traceback" not in err
+    assert str(folder / "notes.txt") not in err and str(folder / "broken.ply") in err
+    assert "2 written, 1 skipped, 1 failed" in err and "Traceback" not in err
     back = io.read_cloud(tmp_path / "out" / "bunny.pcd")
     np.testing.assert_allclose(back.points, cloud, atol=1e-6)
     assert back.normals is not None and back.normals.shape == cloud.shape

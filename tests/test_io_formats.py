@@ -302,3 +302,38 @@ def test_missing_extra_names_the_pip_command(tmp_path, monkeypatch, ext, package
                                          rf"{package}: pip install 'laspy\[lazrs\]' pye57 "
                                          rf"\(from a checkout: pip install -e '\.\[las\]'\)"):
         io.read_cloud(tmp_path / f"a{ext}")
+
+
+@pytest.mark.parametrize(("name", "text", "cloud"), [
+    ("a.xyz", "0 0 0\n1 0 0\n", True),
+    ("a.pts", "2\n0 0 0\n1 0 0\n", True),
+    ("a.csv", "x;y;z\n0;0;0\n", True),
+    ("a.txt", "//X,Y,Z,R,G,B\n", True),  # a header without rows: an empty cloud, an error
+    ("a.txt", "# scanner output\n# 1 2 3\n0 0 x\n1,2,3\n", True),  # a bad row: an error
+    ("a.txt", "Scanned 2026-12-20, 3 stations; 12 targets.\nNo GPS.\n", False),
+    ("testset_all.txt", "armadillo100k\nfandisk100k\n", False),  # PCPNet's list files
+    ("labels.txt", "1\n2\n3\n", False),
+    ("uv.csv", "0.5,0.25\n1,2\n", False),
+    ("empty.txt", "", False),
+    ("notes.md", "1 2 3\n", False),
+])
+def test_not_a_cloud_reads_the_extension_and_a_text_files_rows(tmp_path, name, text, cloud):
+    """A folder's text file is a cloud to read (and maybe reject) when a line holds three
+    numbers or an x y z header; a note or a list of names is skipped like other files."""
+    path = tmp_path / name
+    path.write_text(text)
+    why = io.not_a_cloud(path)
+    assert (why is None) == cloud, why
+    if not cloud:
+        assert why.startswith("not a point cloud file")
+
+
+def test_not_a_cloud_reads_only_the_head_of_a_large_text_file(tmp_path, monkeypatch):
+    from jaxnormals.io import text as text_module
+
+    monkeypatch.setattr(text_module, "SNIFF_BYTES", 64)
+    path = tmp_path / "log.txt"
+    path.write_text("a line of prose that is long\n" * 3 + "0 0 0\n")  # rows after the head
+    assert io.not_a_cloud(path) is not None
+    path.write_text("a line of prose\n0 0 0\n" + "1 1 1\n" * 100)
+    assert io.not_a_cloud(path) is None

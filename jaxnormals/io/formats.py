@@ -29,10 +29,10 @@ from jaxnormals.io.scans import (
     read_las,
     require,
 )
-from jaxnormals.io.text import TEXT_EXTENSIONS, read_text, text_bytes
+from jaxnormals.io.text import TEXT_EXTENSIONS, may_be_cloud, read_text, text_bytes
 
 __all__ = ["CLOUD_EXTENSIONS", "COLUMN_EXTENSIONS", "OUTPUT_EXTENSIONS", "check_extension",
-           "read_cloud", "save_cloud", "with_normals", "write_cloud"]
+           "not_a_cloud", "read_cloud", "save_cloud", "with_normals", "write_cloud"]
 
 CLOUD_EXTENSIONS = (".ply", *TEXT_EXTENSIONS, ".npy", *PCD_EXTENSIONS, *LAS_EXTENSIONS,
                     *E57_EXTENSIONS)
@@ -58,6 +58,18 @@ def check_extension(path: Path, *, output: bool = False) -> str:
     if ext in LAS_EXTENSIONS + E57_EXTENSIONS:
         require(ext, path)
     return ext
+
+
+def not_a_cloud(path: Path) -> str | None:
+    """Why a file met in a folder is not a point cloud (its extension; or a text file none
+    of whose lines holds three numbers or an x y z header: a note, a list of names), or
+    None where it may be one (reading it then says whether it is a valid one)."""
+    ext = path.suffix.lower()
+    if ext not in CLOUD_EXTENSIONS:
+        return f"not a point cloud file (extension '{path.suffix or '(none)'}')"
+    if ext in TEXT_EXTENSIONS and not may_be_cloud(path):
+        return "not a point cloud file (text with no line of three numbers nor an x y z header)"
+    return None
 
 
 def read_cloud(path: str | os.PathLike, *, columns: Sequence[str] | None = None,

@@ -36,9 +36,11 @@ from jaxnormals.io.cloud import (
 )
 from jaxnormals.io.table import column_formats, format_rows, table_from_tokens, tokenise
 
-__all__ = ["TEXT_EXTENSIONS", "TextLayout", "read_text", "text_bytes"]
+__all__ = ["TEXT_EXTENSIONS", "TextLayout", "may_be_cloud", "read_text", "text_bytes"]
 
 TEXT_EXTENSIONS = (".xyz", ".pts", ".txt", ".csv")
+# How much of a text file `may_be_cloud` reads: a cloud's first row comes long before.
+SNIFF_BYTES = 1 << 20
 _SEPARATORS = (",", ";")
 _WHAT = "numbers (x y z, then any other columns)"
 _LAST_GAP = re.compile(rb"(\s+)\S+$")
@@ -124,6 +126,32 @@ def _layout_of(raw: bytes) -> tuple[str, tuple[str, ...]]:
         if not data_seen and line.strip():
             comments.append(line.rstrip(b"\r").decode("utf-8", errors="replace"))
     return " ", tuple(comments)
+
+
+def may_be_cloud(path: Path) -> bool:
+    """Whether a text file may hold a cloud: a line of its first SNIFF_BYTES, outside
+    ``#`` comments, holds three numbers or names x, y and z (a header). A note, a list of
+    names (PCPNet's ``testset_all.txt``) or a column of labels does not: a folder's such
+    files are not point clouds. True where the file cannot be read (reading it says why).
+    """
+    try:
+        with open(path, "rb") as f:
+            head = f.read(SNIFF_BYTES)
+    except OSError:
+        return True
+    lines = head.split(b"\n")
+    if len(head) == SNIFF_BYTES:
+        lines = lines[:-1]  # cut inside a line
+    for line in lines:
+        content = line.split(b"#", 1)[0]
+        for sep in _SEPARATORS:
+            content = content.replace(sep.encode(), b" ")
+        tokens = content.split()
+        if sum(_is_number(t) for t in tokens) >= 3:
+            return True
+        if {b"x", b"y", b"z"} <= {t.strip(b"/\"'").lower() for t in tokens}:
+            return True
+    return False
 
 
 def _fill_empty_cells(raw: bytes, delimiter: str) -> bytes:
