@@ -156,6 +156,9 @@ def _printer(quiet: bool):
         print(f"{item['output']}: {item['points']} points, model {item['model']} "
               f"({_trained_patches(item)}), {item['seconds']:.1f} s, "
               f"{item['points_per_second']:.0f} points/s"
+              + (f"; {item['holes']} points without coordinates "
+                 + ("kept, with NaN normals" if item["holes_kept"] else "left out")
+                 if item.get("holes") else "")
               + (f"; picture {item['picture']}" if item.get("picture") else ""), flush=True)
 
     return report

@@ -146,7 +146,9 @@ class FilesReport:
 
     Attributes:
       written: one summary dict per cloud written: input, output, points, model, scales,
-        seconds, points_per_second, picture (a path or None), neighbourhood (the
+        seconds, points_per_second, holes (the file's points without coordinates,
+        `io.holes`) and holes_kept (written back with NaN normals: a PCD output; else left
+        out), picture (a path or None), neighbourhood (the
         `inference.CloudNormals` summary: patches, sources_text, stages, warnings, ...).
       skipped: (path, reason) of the files of a folder that are not point clouds.
       failed: (path, reason) of the clouds that could not be read, predicted or written.
@@ -330,6 +332,7 @@ def _one_cloud(m: Model, src: Path, dst: Path, options: PredictOptions, settings
             "scales": list(m.scales), "seconds": seconds,
             "neighbours": list(mc.neighbours) if mc.neighbourhood == "knn" else [],
             "points_per_second": n / seconds if seconds > 0 else float("inf"),
+            "holes": io.holes(cloud), "holes_kept": dst.suffix.lower() in io.PCD_EXTENSIONS,
             "picture": drawn, "neighbourhood": result.summary}
 
 

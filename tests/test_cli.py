@@ -598,3 +598,25 @@ def test_picture_of_the_result(tmp_path, model_dir, cloud):
                 "--picture") == 0
     png = tmp_path / "o.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_an_organized_pcd_is_predicted_where_it_has_points(tmp_path, model_dir, cloud, capsys):
+    """The holes of an organized PCD are left out of the prediction and come back with NaN
+    normals; the other points get the normals of the same cloud without the holes."""
+    pypcd4 = pytest.importorskip("pypcd4")
+    xyz = cloud.copy()
+    holes = np.zeros(len(xyz), bool)
+    holes[::7] = True
+    xyz[holes] = np.nan
+    pc = pypcd4.PointCloud.from_xyz_points(xyz)
+    pc.metadata = pc.metadata.derive(width=30, height=20)
+    pc.save(str(tmp_path / "org.pcd"))
+    assert cli.main(["predict", str(tmp_path / "org.pcd"), "-o", str(tmp_path / "out.pcd"),
+                     "--ckpt", model_dir]) == 0
+    assert f"{holes.sum()} points without coordinates kept, with NaN normals" in \
+        capsys.readouterr().out
+    record = io.read_cloud(tmp_path / "out.pcd").layout.record
+    normals = np.stack([record[f"normal_{c}"] for c in "xyz"], axis=1)
+    assert np.isnan(normals[holes]).all()
+    model = predict.resolve_model(model_dir)
+    np.testing.assert_allclose(normals[~holes], _normals(model, cloud[~holes]), atol=1e-6)

@@ -336,14 +336,53 @@ def test_pcd_normals_replaced_in_place_and_registered(tmp_path):
     assert io.read_cloud(tmp_path / "m.pcd").sensors is None
 
 
-def test_pcd_with_nan_points_is_a_clear_error(tmp_path):
+@pytest.mark.parametrize("encoding", ["ascii", "binary", "binary_compressed"])
+def test_an_organized_pcd_comes_back_with_its_holes(tmp_path, encoding):
+    """A depth camera's organized cloud (WIDTH x HEIGHT, NaN where nothing returned): the
+    cloud is its points with coordinates, and the file comes back as read, with normals at
+    those points and NaN normals at the holes (PCL's convention)."""
     pypcd4 = pytest.importorskip("pypcd4")
-    xyz = np.random.default_rng(7).random((N, 3)).astype(np.float32)
-    xyz[3] = np.nan
-    pypcd4.PointCloud.from_xyz_points(xyz).save(str(tmp_path / "org.pcd"))
-    with pytest.raises(InputError, match=r"org\.pcd: 1 of 30 points have NaN.*point 3.*"
-                                         r"removeNaNFromPointCloud"):
-        io.read_cloud(tmp_path / "org.pcd")
+    width, height = 6, 5
+    rng = np.random.default_rng(7)
+    xyz = rng.random((width * height, 3)).astype(np.float32)
+    holes = np.zeros(width * height, bool)
+    holes[[0, 3, 17, 29]] = True
+    xyz[holes] = np.nan
+    xyz[17, 2] = np.inf  # one infinite coordinate is a hole too
+    intensity = rng.integers(0, 4000, width * height).astype(np.uint16)
+    pc = pypcd4.PointCloud.from_points([*xyz.T, intensity], ("x", "y", "z", "intensity"),
+                                       (np.float32, np.float32, np.float32, np.uint16))
+    pc.metadata = pc.metadata.derive(width=width, height=height)
+    pc.save(str(tmp_path / "org.pcd"), encoding=pypcd4.Encoding(encoding))
+    cloud = io.read_cloud(tmp_path / "org.pcd")
+    np.testing.assert_array_equal(cloud.points, xyz[~holes])
+    np.testing.assert_array_equal(cloud.fields["intensity"], intensity[~holes])
+    assert io.holes(cloud) == 4
+    normals = np.tile(np.float32([0, 0, 1]), (len(cloud.points), 1))
+    io.save_cloud(tmp_path / "out.pcd", io.with_normals(cloud, normals))
+    head = (tmp_path / "out.pcd").read_bytes().split(b"DATA")[0].decode()
+    assert f"WIDTH {width}\n" in head and f"HEIGHT {height}\n" in head
+    assert f"POINTS {width * height}\n" in head
+    back = io.read_cloud(tmp_path / "out.pcd")
+    np.testing.assert_array_equal(back.points, cloud.points)
+    np.testing.assert_array_equal(back.normals, normals)
+    np.testing.assert_array_equal(back.fields["intensity"], intensity[~holes])
+    record = back.layout.record
+    np.testing.assert_array_equal(record["x"], xyz[:, 0])  # the holes as read
+    np.testing.assert_array_equal(record["z"], xyz[:, 2])
+    assert np.isnan(record["normal_x"][holes]).all() and (record["normal_z"][~holes] == 1).all()
+    np.testing.assert_array_equal(record["intensity"], intensity)
+    # Another format holds the points with coordinates only.
+    io.save_cloud(tmp_path / "out.ply", io.with_normals(cloud, normals))
+    assert len(io.read_cloud(tmp_path / "out.ply").points) == width * height - 4
+
+
+def test_a_pcd_of_holes_only_is_a_clear_error(tmp_path):
+    pypcd4 = pytest.importorskip("pypcd4")
+    pypcd4.PointCloud.from_xyz_points(np.full((N, 3), np.nan, np.float32)).save(
+        str(tmp_path / "dark.pcd"))
+    with pytest.raises(InputError, match=r"dark\.pcd: every one of its 30 points has NaN"):
+        io.read_cloud(tmp_path / "dark.pcd")
 
 
 # --- structured NPY -------------------------------------------------------------------------

@@ -20,6 +20,7 @@ from jaxnormals.io.formats import (
     COLUMN_EXTENSIONS,
     OUTPUT_EXTENSIONS,
     check_extension,
+    holes,
     not_a_cloud,
     read_cloud,
     save_cloud,
@@ -27,6 +28,7 @@ from jaxnormals.io.formats import (
     write_cloud,
 )
 from jaxnormals.io.paths import output_name, plan_outputs
+from jaxnormals.io.pcd import PCD_EXTENSIONS
 from jaxnormals.io.pcpnet import (
     PCPNetShape,
     read_pcpnet_cloud,
@@ -41,6 +43,7 @@ __all__ = [
     "COLUMN_EXTENSIONS",
     "NORMALS_MODES",
     "OUTPUT_EXTENSIONS",
+    "PCD_EXTENSIONS",
     "TEXT_EXTENSIONS",
     "UNIT_TOLERANCE",
     "Cloud",
@@ -48,6 +51,7 @@ __all__ = [
     "atomic_write",
     "check_column_names",
     "check_extension",
+    "holes",
     "not_a_cloud",
     "output_name",
     "plan_outputs",

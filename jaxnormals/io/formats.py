@@ -19,7 +19,7 @@ from jaxnormals.io.atomic import atomic_write
 from jaxnormals.io.checks import check_array
 from jaxnormals.io.cloud import Cloud, check_normals_mode
 from jaxnormals.io.npy import npy_bytes, read_npy
-from jaxnormals.io.pcd import PCD_EXTENSIONS, pcd_bytes, read_pcd
+from jaxnormals.io.pcd import PCD_EXTENSIONS, PcdLayout, pcd_bytes, read_pcd
 from jaxnormals.io.ply import ply_bytes, read_ply
 from jaxnormals.io.scans import (
     E57_EXTENSIONS,
@@ -32,7 +32,7 @@ from jaxnormals.io.scans import (
 from jaxnormals.io.text import TEXT_EXTENSIONS, may_be_cloud, read_text, text_bytes
 
 __all__ = ["CLOUD_EXTENSIONS", "COLUMN_EXTENSIONS", "OUTPUT_EXTENSIONS", "check_extension",
-           "not_a_cloud", "read_cloud", "save_cloud", "with_normals", "write_cloud"]
+           "holes", "not_a_cloud", "read_cloud", "save_cloud", "with_normals", "write_cloud"]
 
 CLOUD_EXTENSIONS = (".ply", *TEXT_EXTENSIONS, ".npy", *PCD_EXTENSIONS, *LAS_EXTENSIONS,
                     *E57_EXTENSIONS)
@@ -58,6 +58,16 @@ def check_extension(path: Path, *, output: bool = False) -> str:
     if ext in LAS_EXTENSIONS + E57_EXTENSIONS:
         require(ext, path)
     return ext
+
+
+def holes(cloud: Cloud) -> int:
+    """How many records of the file `cloud` was read from have no coordinates (a PCD's NaN
+    points: left out of ``cloud.points``; a PCD output writes them back as read, with NaN
+    normals, other formats hold ``cloud.points`` only); 0 for every other cloud."""
+    layout = cloud.layout
+    if isinstance(layout, PcdLayout) and layout.valid is not None:
+        return int(np.count_nonzero(~layout.valid))
+    return 0
 
 
 def not_a_cloud(path: Path) -> str | None:

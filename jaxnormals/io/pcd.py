@@ -5,12 +5,14 @@ normal names of `jaxnormals.io.cloud.normal_triplet`); every other field is a fi
 stored dtype, (N, k) for a field of COUNT k; a packed ``rgb``/``rgba`` float is kept bit
 for bit (ASCII files hold it as PCL writes it, the integer of its bits). Padding fields
 (``_``) are kept for the writer but are not fields. A ``VIEWPOINT`` line becomes
-`Cloud.sensors` (its translation, one row). Points with NaN coordinates (organized or
-non-dense clouds) are an error: remove them first (``pcl::removeNaNFromPointCloud``).
+`Cloud.sensors` (its translation, one row). Points with NaN or infinite coordinates (the
+holes of an organized or non-dense cloud: no return there) are left out of the cloud and
+kept in its layout; a file of holes only is an error.
 
 Writing a cloud read from a PCD gives that file back with the normals set (replaced in
 place, or added as float ``normal_x normal_y normal_z``): every field, padding, WIDTH and
-HEIGHT, VIEWPOINT, the header comments and the encoding. Other clouds are written binary:
+HEIGHT, VIEWPOINT, the header comments and the encoding; its holes come back as they were
+read, with NaN normals (as PCL's NormalEstimation writes them). Other clouds are written binary:
 x y z [fields] normal_x normal_y normal_z, with a VIEWPOINT only at a single sensor.
 """
 
@@ -53,6 +55,8 @@ class PcdLayout:
       version: the VERSION as written (``.5``, ``0.7``: pypcd4 validates only 0.7 headers,
         whose layout older ones share).
       viewpoint: the header's VIEWPOINT line as written, or None (before version 0.7).
+      valid: (N,) bool, the records with finite coordinates (the cloud's points, in order),
+        or None when every record has them.
     """
 
     metadata: object
@@ -63,6 +67,7 @@ class PcdLayout:
     normals: tuple[str, str, str] | None
     version: str = "0.7"
     viewpoint: str | None = None
+    valid: np.ndarray | None = dataclasses.field(default=None, repr=False)
 
 
 def _pypcd4():
@@ -122,8 +127,8 @@ def read_pcd(path: Path, *, normals: str = "keep") -> Cloud:
       Cloud with points in the x/y/z float dtype, float32 unit normals or None, fields,
       sensors (1, 3) from a VIEWPOINT line (else None), a PcdLayout.
     Raises:
-      InputError: a malformed header or data, no x/y/z field, no points, NaN coordinates,
-        NaN or zero-length normals to be kept.
+      InputError: a malformed header or data, no x/y/z field, no points, NaN coordinates
+        at every point, NaN or zero-length normals to be kept (at points with coordinates).
     """
     pypcd4 = _pypcd4()
     raw = read_bytes(path)
@@ -161,18 +166,21 @@ def read_pcd(path: Path, *, normals: str = "keep") -> Cloud:
                                            for i in found)
     roles = [*xyz, *(nrm or ())]
     values = np.stack([record[n].astype(np.float64) for n in roles], axis=1)
-    holes = np.flatnonzero(~np.isfinite(values[:, :3]).all(axis=1))
-    if holes.size:
-        raise InputError(f"{holes.size} of {len(values)} points have NaN or infinite "
-                         f"coordinates (first: point {holes[0]}, 0-based; an organized or "
-                         f"non-dense cloud): remove them first, e.g. with "
-                         f"pcl::removeNaNFromPointCloud", path=path)
+    finite = np.isfinite(values[:, :3]).all(axis=1)
+    if not finite.any():
+        raise InputError(f"every one of its {len(values)} points has NaN or infinite "
+                         f"coordinates", path=path)
+    valid = None if finite.all() else finite
+    points_record = record if valid is None else record[valid]
+    if valid is not None:
+        values = values[valid]
     kinds = [record.dtype[n] for n in xyz]
     point_dtype = np.result_type(*kinds, np.float32) if all(k.kind == "f" for k in kinds) \
         else np.dtype(np.float64)
     columns = Columns(tuple(roles), (0, 1, 2), None if nrm is None else (3, 4, 5), True)
     viewpoint = keyword_lines.get("VIEWPOINT")
-    layout = PcdLayout(metadata, record, encoding, tuple(comments), xyz, nrm, version, viewpoint)
+    layout = PcdLayout(metadata, record, encoding, tuple(comments), xyz, nrm, version, viewpoint,
+                       valid)
     cloud = cloud_from_table(path, values, None, columns, dtype=point_dtype, layout=layout,
                              normals=normals)
     fields = {}
@@ -180,9 +188,9 @@ def read_pcd(path: Path, *, normals: str = "keep") -> Cloud:
         if name in roles or name.startswith(_PAD):
             continue
         if metadata.count[i] == 1:
-            fields[name] = np.array(record[name])
+            fields[name] = np.array(points_record[name])
         else:
-            fields[name] = np.stack([record[f"{name}__{j:04d}"]
+            fields[name] = np.stack([points_record[f"{name}__{j:04d}"]
                                      for j in range(metadata.count[i])], axis=1)
     sensors = None if viewpoint is None else \
         np.asarray(metadata.viewpoint[:3], np.float64)[None]
@@ -215,8 +223,13 @@ def pcd_bytes(cloud: Cloud) -> bytes:
     many points (see the module docstring), else a new binary file."""
     pypcd4 = _pypcd4()
     pts = np.asarray(cloud.points)
+    fields, normals = dict(cloud.fields), cloud.normals
     n = pts.shape[0]
     layout = cloud.layout if isinstance(cloud.layout, PcdLayout) else None
+    if layout is not None and layout.valid is not None and \
+            np.count_nonzero(layout.valid) == n:
+        pts, fields, normals = _with_holes(layout, pts, fields, normals)
+        n = pts.shape[0]
     if layout is not None and len(layout.record) != n:
         layout = None
     if layout is None:
@@ -239,9 +252,9 @@ def pcd_bytes(cloud: Cloud) -> bytes:
         encoding, comments = layout.encoding, layout.comments
         version, viewpoint_line = layout.version, layout.viewpoint
     values: dict[str, np.ndarray] = dict(zip(xyz, pts.T, strict=True))
-    values.update(cloud.fields)
-    if cloud.normals is not None:
-        values.update(zip(nrm_names, np.asarray(cloud.normals, np.float32).T, strict=True))
+    values.update(fields)
+    if normals is not None:
+        values.update(zip(nrm_names, np.asarray(normals, np.float32).T, strict=True))
     for name, column in values.items():
         if name not in meta["fields"]:
             column = np.asarray(column)
@@ -283,6 +296,37 @@ def pcd_bytes(cloud: Cloud) -> bytes:
              for line in lines]
     head = "".join(line + "\n" for line in [*comments, *lines])
     return head.encode("utf-8") + b"DATA " + data
+
+
+def _with_holes(layout: PcdLayout, pts: np.ndarray, fields: dict[str, np.ndarray],
+                normals: np.ndarray | None
+                ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray | None]:
+    """A cloud's points, fields and normals put back among the holes of the file it was read
+    from: the holes' records as read (a field new to the file NaN or 0 there), NaN normals."""
+    valid, record = layout.valid, layout.record
+
+    def spread(name: str, column: np.ndarray, read: np.ndarray | None) -> np.ndarray:
+        column = np.asarray(column)
+        if read is None:
+            fill = np.nan if column.dtype.kind == "f" else 0
+            read = np.full((len(valid), *column.shape[1:]), fill, column.dtype)
+        full = np.array(read, dtype=np.result_type(read.dtype, column.dtype))
+        full[valid] = column
+        return full
+
+    def read_values(name: str) -> np.ndarray | None:
+        if name in record.dtype.names:
+            return record[name]
+        parts = [key for key in record.dtype.names if key.startswith(f"{name}__")]
+        return np.stack([record[key] for key in sorted(parts)], axis=1) if parts else None
+
+    full_pts = np.stack([spread(c, pts[:, i], read_values(c))
+                         for i, c in enumerate(layout.xyz)], axis=1).astype(pts.dtype)
+    full_fields = {name: spread(name, column, read_values(name))
+                   for name, column in fields.items()}
+    full_normals = None if normals is None else spread(
+        "normals", np.asarray(normals, np.float32), np.full((len(valid), 3), np.nan, np.float32))
+    return full_pts, full_fields, full_normals
 
 
 def _compressed(record: np.ndarray) -> bytes:
