@@ -305,7 +305,7 @@ def _with_holes(layout: PcdLayout, pts: np.ndarray, fields: dict[str, np.ndarray
     from: the holes' records as read (a field new to the file NaN or 0 there), NaN normals."""
     valid, record = layout.valid, layout.record
 
-    def spread(name: str, column: np.ndarray, read: np.ndarray | None) -> np.ndarray:
+    def spread(column: np.ndarray, read: np.ndarray | None) -> np.ndarray:
         column = np.asarray(column)
         if read is None:
             fill = np.nan if column.dtype.kind == "f" else 0
@@ -320,12 +320,12 @@ def _with_holes(layout: PcdLayout, pts: np.ndarray, fields: dict[str, np.ndarray
         parts = [key for key in record.dtype.names if key.startswith(f"{name}__")]
         return np.stack([record[key] for key in sorted(parts)], axis=1) if parts else None
 
-    full_pts = np.stack([spread(c, pts[:, i], read_values(c))
+    full_pts = np.stack([spread(pts[:, i], read_values(c))
                          for i, c in enumerate(layout.xyz)], axis=1).astype(pts.dtype)
-    full_fields = {name: spread(name, column, read_values(name))
+    full_fields = {name: spread(column, read_values(name))
                    for name, column in fields.items()}
     full_normals = None if normals is None else spread(
-        "normals", np.asarray(normals, np.float32), np.full((len(valid), 3), np.nan, np.float32))
+        np.asarray(normals, np.float32), np.full((len(valid), 3), np.nan, np.float32))
     return full_pts, full_fields, full_normals
 
 
