@@ -136,21 +136,23 @@ def may_be_cloud(path: Path) -> bool:
     """
     try:
         with open(path, "rb") as f:
-            head = f.read(SNIFF_BYTES)
+            seen = 0
+            # Line by line, so that a cloud is told by its first rows, not its first MiB
+            # (readline's bound: a file of one endless line is not read whole).
+            while line := f.readline(SNIFF_BYTES - seen + 1):
+                seen += len(line)
+                if seen > SNIFF_BYTES:
+                    return False  # a line cut at the limit
+                content = line.split(b"#", 1)[0]
+                for sep in _SEPARATORS:
+                    content = content.replace(sep.encode(), b" ")
+                tokens = content.split()
+                if sum(_is_number(t) for t in tokens) >= 3:
+                    return True
+                if {b"x", b"y", b"z"} <= {t.strip(b"/\"'").lower() for t in tokens}:
+                    return True
     except OSError:
         return True
-    lines = head.split(b"\n")
-    if len(head) == SNIFF_BYTES:
-        lines = lines[:-1]  # cut inside a line
-    for line in lines:
-        content = line.split(b"#", 1)[0]
-        for sep in _SEPARATORS:
-            content = content.replace(sep.encode(), b" ")
-        tokens = content.split()
-        if sum(_is_number(t) for t in tokens) >= 3:
-            return True
-        if {b"x", b"y", b"z"} <= {t.strip(b"/\"'").lower() for t in tokens}:
-            return True
     return False
 
 
