@@ -171,6 +171,30 @@ def pca_with_variation(points, query_indices=None, *, k: int, tree: cKDTree | No
     return normals, variation
 
 
+def pca_projection(points, query_indices=None, *, k: int, tree: cKDTree | None = None,
+                   workers: int = 1, chunk: int = _DEFAULT_CHUNK,
+                   source: str | os.PathLike | None = None, checked: bool = False
+                   ) -> np.ndarray:
+    """Each query point moved onto the PCA plane of its k nearest points (one step of a
+    moving-least-squares projection: the plane through their centroid, normal to the
+    smallest-eigenvalue eigenvector). Noise across the surface is averaged away; a point on
+    a plane stays where it is; creases are rounded over about k points.
+
+    Args:
+      points, query_indices, k, tree, workers, chunk, source: as `pca_normals`.
+      checked: as `pca_with_variation`.
+    Returns:
+      (M, 3) float64 projected positions, in the points' units.
+    """
+    pts, q, tree = _prepare(points, query_indices, k, tree, source, checked)
+    out = np.empty((q.shape[0], 3), dtype=np.float64)
+    for rows, nb, centres in _neighbourhoods(pts, q, k, tree, workers, chunk):
+        normal = _pca_frames(nb)[:, :, 0]
+        offset = np.sum((centres - nb.mean(axis=1)) * normal, axis=1, keepdims=True)
+        out[rows] = centres - offset * normal
+    return out
+
+
 def _monomial_exponents(order: int) -> np.ndarray:
     """(C, 2) int exponents (i, j) of x^i y^j with i + j <= order, graded order."""
     return np.array([(d - j, j) for d in range(order + 1) for j in range(d + 1)],

@@ -240,6 +240,14 @@ class InferenceConfig:
     # 0 = off (a new model's default; the shipped weights have 12; the fast preset sets 0).
     filter_neighbours: int = 0
     filter_angle: float = 25.0
+    # The denoised view (knn models; inference.denoising): where the gate gives the scales
+    # after the first more than denoise_min_weight (noisy surfaces), the network also runs,
+    # in one PCA frame, on the cloud with every point moved onto the PCA plane of its
+    # denoise_neighbours nearest points, and that normal is averaged in by the same weight
+    # (about twice the network there). 0 = off (a new model's default; the shipped weights
+    # have 64; the fast preset sets 0).
+    denoise_neighbours: int = 0
+    denoise_min_weight: float = 0.99
     # The network's compute dtype in prediction: "model" (model.dtype), "float32",
     # "bfloat16", or "auto": bfloat16 where the hardware has fast bf16 matmuls (a GPU or TPU,
     # a CPU with AMX or AVX512-BF16), else float32 (inference.prediction.compute_dtype).
@@ -446,6 +454,12 @@ def validate_inference(i: InferenceConfig) -> InferenceConfig:
     if i.filter_neighbours < 0:
         raise ConfigError(f"inference.filter_neighbours must be >= 0 (0 = off), got "
                           f"{i.filter_neighbours}")
+    if i.denoise_neighbours < 0 or 0 < i.denoise_neighbours < 3:
+        raise ConfigError(f"inference.denoise_neighbours must be 0 (off) or >= 3 (a plane "
+                          f"needs 3 points), got {i.denoise_neighbours}")
+    if not 0 <= i.denoise_min_weight < 1:
+        raise ConfigError(f"inference.denoise_min_weight must be in [0, 1), got "
+                          f"{i.denoise_min_weight}")
     if not 0 < i.filter_angle < 90:
         raise ConfigError(f"inference.filter_angle must be in (0, 90) degrees, got "
                           f"{i.filter_angle}")

@@ -132,7 +132,8 @@ class Preset(enum.Enum):
 
     EXACT = "exact"        # the network at every point
     BALANCED = "balanced"  # the model's inference settings (flat PCA, the shared tier)
-    FAST = "fast"          # balanced, the wide flat-PCA tier on, one PCA frame, no filter
+    FAST = "fast"          # balanced, the wide flat-PCA tier on, one PCA frame, no filter,
+    #                        no denoised view
 
 
 class Orient(enum.Enum):
@@ -265,7 +266,8 @@ class PredictOptions:
                                            share_angle=0.0)
         elif self.preset is Preset.FAST:
             resolved = dataclasses.replace(
-                model, filter_neighbours=0, frame_flips=1, wide_variation=model.wide_variation
+                model, filter_neighbours=0, frame_flips=1, denoise_neighbours=0,
+                wide_variation=model.wide_variation
                 if model.wide_variation > 0 else FAST_WIDE_VARIATION)
         else:
             resolved = model

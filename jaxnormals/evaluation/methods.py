@@ -272,7 +272,9 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
     """A trained (or random) :class:`jaxnormals.inference.Model` as a method.
 
     Predictions come from ``jaxnormals.inference.run_network`` (the network at every
-    evaluated point); a model whose ``inference.filter_neighbours`` is on then gets the
+    evaluated point), with the denoised view averaged in where ``inference.denoise_neighbours``
+    is on (`inference.denoising`, as the network stage runs it); a model whose
+    ``inference.filter_neighbours`` is on then gets the
     neighbour filter (`inference.filtering.filter_query`) as ``inference.cloud_normals``
     runs it with the exact preset: where a point's nearest points are all evaluated too
     (``--all-points``), not at a sparse ``.pidx`` query. The cloud's ground-truth normals
@@ -291,7 +293,7 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
     """
     from jaxnormals import inference  # deferred: importing JAX is not needed for baselines
     from jaxnormals.config import thetas_of
-    from jaxnormals.inference import filtering
+    from jaxnormals.inference import denoising, filtering
 
     mc, settings = model.config.model, model.config.inference
     name = name or str(model.name or "model")
@@ -304,11 +306,14 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         sampler = model.sampler(points, gt, name=ec.cloud.name)
         pred = inference.run_network(model, points, query, normals=gt, batch_size=batch_size,
                                      seed=seed, name=ec.cloud.name, sampler=sampler)
-        normals = pred.normals
+        normals, weight = pred.normals, filtering.filter_weight(pred.scale_weights)
+        if denoising.runs_on(settings.denoise_neighbours, sampler.neighbourhood, len(points)):
+            normals, _ = denoising.with_view(model, sampler, query, normals, weight, settings,
+                                             batch_size=batch_size, seed=seed,
+                                             name=ec.cloud.name)
         if filtering.runs_on(settings.filter_neighbours, sampler.neighbourhood, len(points)):
             normals, _ = filtering.filter_query(
-                sampler.tree, sampler.points, query, normals,
-                filtering.filter_weight(pred.scale_weights),
+                sampler.tree, sampler.points, query, normals, weight,
                 settings.filter_neighbours, settings.filter_angle)
         return MethodOutput(normals=normals, selected_scale=pred.selected_scale,
                             point_logits=pred.point_logits, plane_labels=pred.plane_labels)
@@ -332,6 +337,8 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         # earlier stage, which predicted the neighbours of a sparse query, do not match).
         fp["filter"] = [int(settings.filter_neighbours), float(settings.filter_angle),
                         "complete"]
+    if settings.denoise_neighbours > 0 and mc.neighbourhood == "knn":
+        fp["denoise"] = [int(settings.denoise_neighbours), float(settings.denoise_min_weight)]
     if settings.frame_flips != 1:  # absent for 1, so that earlier results stay valid
         fp["frame_flips"] = int(settings.frame_flips)
         if settings.frame_scales:

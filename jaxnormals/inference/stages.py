@@ -13,7 +13,10 @@ of them (returns their positions, normals and sources) and reports one line of t
     shared      knn models: the network at every share_stride-th point (the anchors), their
                 agreeing mean between them, the network where they disagree (`sharing`)
     network     the network (`run_network`) at every point left (with the shipped weights, the
-                small scale averaged over its patch's PCA frames where the gate reads it)
+                small scale averaged over its patch's PCA frames where the gate reads it);
+                where inference.denoise_neighbours > 0 (knn models), also on the cloud
+                projected onto its local PCA planes, averaged in by the gate's weight of the
+                larger scales (`denoising`; the shared tier's anchors get it too)
     filter      then, where inference.filter_neighbours > 0 (knn models; the shipped weights,
                 not the fast preset), each network normal moved towards its neighbours'
                 (`filtering`) where those are all in the query (a whole cloud: everywhere;
@@ -45,7 +48,7 @@ from jaxnormals import baselines, distributed
 from jaxnormals.checks import check_cloud, check_indices
 from jaxnormals.config import InferenceConfig, knn_neighbour_counts
 from jaxnormals.errors import InputError
-from jaxnormals.inference import filtering, sharing
+from jaxnormals.inference import denoising, filtering, sharing
 from jaxnormals.inference.models import Model
 from jaxnormals.inference.prediction import BLOCK, FALLBACK_NEIGHBOURS, run_network
 from jaxnormals.options import Neighbourhood, PredictOptions, Rule
@@ -136,6 +139,24 @@ class _Run:
     # (query.size,) filtering.filter_weight where the network ran, else 0
     # (the neighbour filter's blend; `network` fills it).
     large_weight: np.ndarray | None = None
+    # The denoised view (inference.denoising): on, its sampler once built, and the number of
+    # query points it ran at.
+    denoised: bool = False
+    view_sampler: PatchSampler | None = None
+    viewed: int = 0
+
+    def view(self, query: np.ndarray, normals: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        """`normals` (M, 3) of the network at cloud indices `query` (M,), with the denoised
+        view averaged in where `weight` (M,) passes (`denoising.with_view`)."""
+        if not self.denoised:
+            return normals
+        hood = self.options.neighbourhood
+        normals, self.view_sampler = denoising.with_view(
+            self.model, self.sampler, query, normals, weight, self.settings,
+            view_sampler=self.view_sampler, batch_size=self.options.batch_size,
+            seed=self.options.seed, name=self.name, radius=hood.radius,
+            neighbours=hood.neighbours)
+        return normals
 
     def network(self, positions: np.ndarray) -> np.ndarray:
         """The network's normals at ``query[positions]``: `chunk_size` positions per
@@ -156,11 +177,14 @@ class _Run:
                 progress=False if self.split else self.bar, name=label,
                 block_start=start // BLOCK, sampler=self.sampler,
                 settings=self.settings)
-            mine[part - first] = pred.normals
-            weight[part - first] = filtering.filter_weight(pred.scale_weights)
+            large = filtering.filter_weight(pred.scale_weights)
+            mine[part - first] = self.view(self.query[positions[part]], pred.normals, large)
+            weight[part - first] = large
         if self.split:
             mine, weight = distributed.gather_rows(mine), distributed.gather_rows(weight)
             self.bar.update(positions.size)
+        if self.denoised:  # counted on the gathered weights: every process says the same
+            self.viewed += denoising.view_rows(weight, self.settings.denoise_min_weight).size
         if self.large_weight is not None:
             self.large_weight[positions] = weight
         return mine
@@ -422,7 +446,8 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
     run = _Run(points=sampler.points, tree=sampler.tree, rank=sampler.leaf_rank, query=query,
                bar=bar, name=name, split=split, overridden=hood.rule is not Rule.MODEL,
                model=model, sampler=sampler, settings=settings, options=options,
-               large_weight=np.zeros(query.size, np.float32) if filtered else None)
+               large_weight=np.zeros(query.size, np.float32) if filtered else None,
+               denoised=denoising.runs_on(settings.denoise_neighbours, sampler.neighbourhood, n))
     stages: list[Callable[[np.ndarray], StageResult]] = [
         lambda left: flat_pca_stage(run, left, k=settings.fast_neighbours,
                                     threshold=settings.fast_variation, source=FLAT_PCA),
@@ -446,6 +471,12 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
         (settings.wide_neighbours, settings.wide_variation, WIDE_PCA)) if t > 0 and n >= k]
     normals, sources = _assembled(query.size, results)
     lines = [r.line for r in results]
+    if run.denoised:
+        lines.append(_view_line(run, settings))
+    elif settings.denoise_neighbours > 0:  # asked for, but it cannot run here
+        why = ("it needs knn patches; these are balls" if sampler.neighbourhood != "knn"
+               else f"the cloud has fewer than {settings.denoise_neighbours} points")
+        lines.append(f"denoised view: off ({why})")
     if filtered:
         normals, complete = filtering.filter_query(
             sampler.tree, sampler.points, query, normals, run.large_weight,
@@ -456,6 +487,14 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
                else f"the cloud has no more than {settings.filter_neighbours} points")
         lines.append(f"filter: off ({why})")
     return _finish(normals, sources, lines, summary, tiers)
+
+
+def _view_line(run: _Run, settings: InferenceConfig) -> str:
+    share = run.viewed / run.query.size
+    return (f"denoised view: {_percent(share)} (the network also on the cloud projected onto "
+            f"the planes of {settings.denoise_neighbours} nearest points, averaged in by the "
+            f"gate's weight of the larger scales where it is above "
+            f"{settings.denoise_min_weight:g})")
 
 
 def _filter_line(complete: np.ndarray, large_weight: np.ndarray,
