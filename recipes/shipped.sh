@@ -103,9 +103,14 @@ train knn3 --init-from $RUNS/knn2 "${KNN_64_256[@]}"
 #    validation (MODEL_CARD.md, "The small scale's frames where the gate reads it"), and
 #    its frames at 56, 64 and 72 neighbours (inference.frame_neighbours) too (MODEL_CARD.md,
 #    "The small scale at three neighbour counts"); `--preset fast` runs one frame.
+#    The denoised view (inference.denoise_neighbours = 64, with the config's
+#    denoise_min_weight 0.99: where the gate gives the large scale more than 0.99, the network
+#    also on the cloud projected onto the PCA planes of 64 nearest points, averaged in by that
+#    weight) was chosen on
+#    validation (MODEL_CARD.md, "The denoised view"); `--preset fast` turns it off.
 jaxnormals export $RUNS/knn3 -o "$SHIPPED" --set inference.fast_variation=0.004 \
     --set inference.dtype=auto --set inference.share_angle=16 \
     --set inference.filter_neighbours=12 --set inference.frame_flips=4 \
     --set inference.frame_scales=0 --set inference.frame_min_weight=0.1 \
-    --set inference.frame_neighbours=56,64,72
+    --set inference.frame_neighbours=56,64,72 --set inference.denoise_neighbours=64
 echo "shipped: $SHIPPED"

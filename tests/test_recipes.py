@@ -97,8 +97,8 @@ def test_from_scratch_starts_stage_9_from_the_bbox_recipe(tmp_path):
 
 def test_the_shipped_export_writes_the_tuned_settings_and_leaves_the_wide_tier_off(tmp_path):
     """The last stage's export sets the fast path's threshold, the compute dtype, the shared
-    tier's angle, the neighbour filter and the small scale's frames (and their neighbour
-    counts) as the shipped config has them; the wide tier
+    tier's angle, the neighbour filter, the small scale's frames (and their neighbour
+    counts) and the denoised view as the shipped config has them; the wide tier
     stays off."""
     from jaxnormals import config as config_lib
 
@@ -108,7 +108,8 @@ def test_the_shipped_export_writes_the_tuned_settings_and_leaves_the_wide_tier_o
     assert sets == ["inference.fast_variation=0.004", "inference.dtype=auto",
                     "inference.share_angle=16", "inference.filter_neighbours=12",
                     "inference.frame_flips=4", "inference.frame_scales=0",
-                    "inference.frame_min_weight=0.1", "inference.frame_neighbours=56,64,72"]
+                    "inference.frame_min_weight=0.1", "inference.frame_neighbours=56,64,72",
+                    "inference.denoise_neighbours=64"]
     shipped = config_lib.load_json(ROOT / "jaxnormals/weights/default/config.json")
     built = config_lib.validate(config_lib.override(
         config_lib.Config(model=shipped.model), sets))  # the frames need the model's PCA frame
@@ -118,6 +119,8 @@ def test_the_shipped_export_writes_the_tuned_settings_and_leaves_the_wide_tier_o
     assert (shipped.inference.frame_flips, shipped.inference.frame_scales,
             shipped.inference.frame_min_weight, shipped.inference.frame_neighbours) == (
                 4, (0,), 0.1, (56, 64, 72))
+    assert (shipped.inference.denoise_neighbours, shipped.inference.denoise_min_weight) == (
+        64, 0.99)
 
 
 def test_bbox_recipe_reproduces_the_bbox_v1_config(tmp_path):
