@@ -91,6 +91,16 @@ def test_the_network_stage_averages_in_the_network_on_the_projected_cloud(tiny_k
     np.testing.assert_allclose(sparse.normals, viewed.normals[query], atol=1e-6)
 
 
+def test_the_view_is_the_same_far_from_the_origin(tiny_knn):
+    # A georeferenced scan: coordinates of millions of units around a cloud of a few units.
+    pts = _noisy_plane()
+    offset = np.array([2.5e6, -4.0e6, 3.0e5])
+    near = predict_with(tiny_knn, pts, None, *NO_TIERS, *VIEW)
+    far = predict_with(tiny_knn, pts + offset, None, *NO_TIERS, *VIEW)
+    np.testing.assert_allclose(np.abs(np.sum(near.normals * far.normals, axis=1)), 1.0,
+                               atol=1e-4)
+
+
 def test_the_view_runs_only_where_the_larger_scales_weigh_enough():
     config = validate(dataclasses.replace(Config(), model=tiny_model_config(
         scales=(0.03, 0.05), neighbourhood="knn", neighbours=(24, 48))))

@@ -47,11 +47,12 @@ def runs_on(k: int, neighbourhood: str, num_points: int) -> bool:
 
 def projected_cloud(points: np.ndarray, tree: cKDTree, k: int, *,
                     name: str | os.PathLike | None = None) -> np.ndarray:
-    """(N, 3) float32: every point of the (N, 3) cloud moved onto the PCA plane of its `k`
-    nearest points (itself included); `tree` is the cloud's cKDTree."""
-    moved = baselines.pca_projection(points, k=k, tree=tree, workers=-1,
-                                     chunk=PROJECTION_PIECE, source=name, checked=True)
-    return moved.astype(np.float32)
+    """(N, 3) float64 (as the sampler keeps a cloud: far from the origin, a georeferenced
+    scan's float32 coordinates would be metres apart): every point of the (N, 3) cloud moved
+    onto the PCA plane of its `k` nearest points (itself included); `tree` is the cloud's
+    cKDTree."""
+    return baselines.pca_projection(points, k=k, tree=tree, workers=-1,
+                                    chunk=PROJECTION_PIECE, source=name, checked=True)
 
 
 def view_rows(weight: np.ndarray, min_weight: float) -> np.ndarray:
