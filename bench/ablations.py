@@ -26,7 +26,10 @@ validation) on the validation list (``--testset``, default the config's ``data.v
 never a test list) at ``--points`` ``.pidx`` points per cloud (0: all), as the mean over
 clouds of the angle RMSE in degrees. ``OUT/ablations.md`` and ``OUT/ablations.json`` hold
 the table: per variant the per-seed values, their mean, standard deviation (ddof 1) and
-range, and the change of the mean against ``base``.
+range, and the change of the mean against ``base``. With ``--filter K`` each knn run is also
+scored after the shipped neighbour filter (a ``+ filter`` row), and with ``--view K`` as well
+after the denoised view of K-point planes and then the filter (a ``+ view + filter`` row: what
+the shipped pipeline gives at the scored points).
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ HERE = Path(__file__).resolve().parent
 
 FIXED_VARIANTS = ("base", "no-plane", "fit", "fit-residual", "fit-no-plane")
 FILTERED = " + filter"  # the suffix of a variant's row scored with the neighbour filter
+VIEWED = " + view + filter"  # ... with the denoised view, then the filter (the pipeline's order)
 
 
 def variant_names(config: cfg.Config) -> list[str]:
@@ -97,20 +101,24 @@ def variant_config(config: cfg.Config, name: str) -> cfg.Config:
 
 
 def score(workdir: Path, data_dir: Path, list_file: str, *, points: int, filter_k: int = 0,
-          filter_angle: float = 25.0) -> tuple[dict[str, float], dict[str, float] | None]:
+          filter_angle: float = 25.0, view_k: int = 0
+          ) -> tuple[dict[str, float], dict[str, float] | None, dict[str, float] | None]:
     """Per-cloud angle RMSE (degrees) of a run's best checkpoint at the first `points`
-    ``.pidx`` points (0: all) of each cloud of `list_file`; and with `filter_k` > 0 (a knn
+    ``.pidx`` points (0: all) of each cloud of `list_file`; with `filter_k` > 0 (a knn
     model) the same after the neighbour filter of `filter_k` neighbours at `filter_angle`
-    degrees (else None)."""
+    degrees (else None); and with `view_k` > 0 as well, the same with the denoised view of
+    `view_k`-point planes (`denoising.with_view`, the model's threshold) before the filter
+    (else None)."""
     from scipy.spatial import cKDTree
 
     from jaxnormals.datasets import pcpnet
-    from jaxnormals.inference import filtering, load_model, run_network
+    from jaxnormals.inference import denoising, filtering, load_model, run_network
     from jaxnormals.metrics import rmse_deg
 
     model = load_model(workdir)
     filtered = filter_k > 0 and model.config.model.neighbourhood == "knn"
-    values, values_filtered = {}, {}
+    viewed = filtered and view_k > 0
+    values, values_filtered, values_viewed = {}, {}, {}
     for cloud in pcpnet.load_split(data_dir, list_file):
         query = cloud.pidx if cloud.pidx is not None else np.arange(len(cloud.points))
         query = query[:points] if points > 0 else query
@@ -123,29 +131,42 @@ def score(workdir: Path, data_dir: Path, list_file: str, *, points: int, filter_
         tree = cKDTree(cloud.points)
         around = filtering.neighbour_rows(tree, cloud.points, query, filter_k)
         wide = np.union1d(query, around.ravel())
-        pred = run_network(model, cloud.points, wide, name=cloud.name)
+        sampler = model.sampler(cloud.points, name=cloud.name)
+        pred = run_network(model, cloud.points, wide, name=cloud.name, sampler=sampler)
         at = np.searchsorted(wide, query)
         values[cloud.name] = rmse_deg(pred.normals[at], cloud.normals[query])
-        normals, complete = filtering.filter_query(
-            tree, cloud.points, wide, pred.normals,
-            filtering.filter_weight(pred.scale_weights), filter_k, filter_angle)
-        assert complete[at].all()  # every scored point has its neighbours in `wide`
-        values_filtered[cloud.name] = rmse_deg(normals[at], cloud.normals[query])
-    return values, values_filtered if filtered else None
+        weight = filtering.filter_weight(pred.scale_weights)
+        fields = {"filtered": (values_filtered, pred.normals)}
+        if viewed:
+            with_view, _ = denoising.with_view(
+                model, sampler, wide, pred.normals, weight,
+                dataclasses.replace(model.config.inference, denoise_neighbours=view_k),
+                name=cloud.name)
+            fields["viewed"] = (values_viewed, with_view)
+        for out, field in fields.values():
+            normals, complete = filtering.filter_query(tree, cloud.points, wide, field, weight,
+                                                       filter_k, filter_angle)
+            assert complete[at].all()  # every scored point has its neighbours in `wide`
+            out[cloud.name] = rmse_deg(normals[at], cloud.normals[query])
+    return (values, values_filtered if filtered else None,
+            values_viewed if viewed else None)
 
 
 def run_one(config: cfg.Config, workdir: Path, data_dir: Path, list_file: str, *,
-            points: int, rescore: bool, filter_k: int = 0, filter_angle: float = 25.0) -> dict:
+            points: int, rescore: bool, filter_k: int = 0, filter_angle: float = 25.0,
+            view_k: int = 0) -> dict:
     """Trains (or resumes, or skips) one run and scores it; the record is saved beside it
-    (a finished run asked for a filter score it lacks is scored again)."""
+    (a finished run asked for a filter or view score it lacks is scored again)."""
     from jaxnormals import checkpoints
     from jaxnormals.training import train_and_evaluate
 
     record_path = workdir / "ablation.json"
     record = json.loads(record_path.read_text()) if record_path.is_file() else {}
     wants_filter = filter_k > 0 and config.model.neighbourhood == "knn"
-    if "mean" in record and not rescore and (not wants_filter or record.get("filter") == [
-            filter_k, filter_angle]):
+    wants_view = wants_filter and view_k > 0
+    if "mean" in record and not rescore and (
+            not wants_filter or record.get("filter") == [filter_k, filter_angle]) and (
+            not wants_view or record.get("view") == view_k):
         return record
     if "train_wall_s" not in record:
         resume = bool(checkpoints.complete_steps(checkpoints.RunPaths(workdir).last))
@@ -154,14 +175,18 @@ def run_one(config: cfg.Config, workdir: Path, data_dir: Path, list_file: str, *
         record = {"train_wall_s": round(time.perf_counter() - start, 1),
                   "steps": summary["steps"], "best_loop_val_rmse": summary["best_val_rmse"]}
     start = time.perf_counter()
-    per_cloud, per_cloud_filtered = score(workdir, data_dir, list_file, points=points,
-                                          filter_k=filter_k, filter_angle=filter_angle)
+    per_cloud, per_cloud_filtered, per_cloud_viewed = score(
+        workdir, data_dir, list_file, points=points, filter_k=filter_k,
+        filter_angle=filter_angle, view_k=view_k)
     record.update(per_cloud=per_cloud, mean=float(np.mean(list(per_cloud.values()))),
                   score_wall_s=round(time.perf_counter() - start, 1), list=list_file,
                   points=points)
     if per_cloud_filtered is not None:
         record.update(filter=[filter_k, filter_angle], per_cloud_filtered=per_cloud_filtered,
                       mean_filtered=float(np.mean(list(per_cloud_filtered.values()))))
+    if per_cloud_viewed is not None:
+        record.update(view=view_k, per_cloud_viewed=per_cloud_viewed,
+                      mean_viewed=float(np.mean(list(per_cloud_viewed.values()))))
     record_path.write_text(json.dumps(record, indent=1) + "\n")
     return record
 
@@ -222,6 +247,9 @@ def main(argv=None) -> None:
                    "(the shipped model's 12; 0: off)")
     p.add_argument("--filter-angle", type=float, default=25.0,
                    help="the filter's angle in degrees (the shipped model's 25)")
+    p.add_argument("--view", type=int, default=0, metavar="K",
+                   help="with --filter, also score knn runs with the denoised view of "
+                   "K-point planes before the filter (the shipped model's 64; 0: off)")
     p.add_argument("--tiny", action="store_true", help="configs/tiny.py on a 2,000-point "
                    "built-in dataset: proves the script in minutes (not a measurement)")
     args = p.parse_args(argv)
@@ -245,6 +273,9 @@ def main(argv=None) -> None:
     if args.filter < 0 or not 0 < args.filter_angle < 90:
         raise ConfigError(f"--filter {args.filter} --filter-angle {args.filter_angle}: give "
                           f"K >= 0 neighbours and an angle in (0, 90) degrees")
+    if args.view < 0 or (args.view and not args.filter):
+        raise ConfigError(f"--view {args.view}: give K >= 0 points, and --filter with it (the "
+                          f"view's row is the pipeline's order: view, then filter)")
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     if len(seeds) < 2 or len(set(seeds)) != len(seeds):
         raise ConfigError(f"--seeds {args.seeds}: give at least two distinct seeds")
@@ -260,13 +291,15 @@ def main(argv=None) -> None:
                                       train=dataclasses.replace(vc.train, seed=seed))
             record = run_one(run, args.out / name / f"seed-{seed}", data_dir, list_file,
                              points=args.points, rescore=args.rescore, filter_k=args.filter,
-                             filter_angle=args.filter_angle)
+                             filter_angle=args.filter_angle, view_k=args.view)
             results.setdefault(name, {})[seed] = record
-            if "mean_filtered" in record:
-                results.setdefault(name + FILTERED, {})[seed] = {
-                    "mean": record["mean_filtered"], "train_wall_s": record.get("train_wall_s")}
+            for key, suffix in (("mean_filtered", FILTERED), ("mean_viewed", VIEWED)):
+                if key in record:
+                    results.setdefault(name + suffix, {})[seed] = {
+                        "mean": record[key], "train_wall_s": record.get("train_wall_s")}
             print(json.dumps({"variant": name, "seed": seed, "mean": round(record["mean"], 3),
                               "mean_filtered": record.get("mean_filtered"),
+                              "mean_viewed": record.get("mean_viewed"),
                               "train_wall_s": record.get("train_wall_s")}), flush=True)
     markdown, summary = table(results)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -276,6 +309,8 @@ def main(argv=None) -> None:
         f"{overrides + args.set}"
         + (f"; rows '{FILTERED.strip()}': the same runs with the neighbour filter of "
            f"{args.filter} neighbours at {args.filter_angle:g} degrees" if args.filter else "")
+        + (f"; rows '{VIEWED.strip()}': the same with the denoised view of {args.view}-point "
+           f"planes before the filter" if args.view else "")
         + ".\n\n" + markdown)
     (args.out / "ablations.json").write_text(json.dumps(
         {"config": args.config, "overrides": overrides + args.set, "list": list_file,

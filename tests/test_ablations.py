@@ -77,6 +77,8 @@ def test_unknown_variants_and_test_lists_are_refused(base, tmp_path):
     with pytest.raises(ConfigError, match="an angle in"):
         ablations.main(["--data", str(tmp_path), "--filter", "12", "--filter-angle", "90",
                         "--out", str(tmp_path)])
+    with pytest.raises(ConfigError, match="and --filter with it"):
+        ablations.main(["--data", str(tmp_path), "--view", "64", "--out", str(tmp_path)])
 
 
 def test_the_table_gives_each_variants_seeds_and_spread():
@@ -104,8 +106,8 @@ def test_the_filter_score_is_the_whole_cloud_prediction_at_the_scored_points(tmp
                            "model.neighbours=16,32"])
     model = random_model(config, seed=3)
     export_model(model, tmp_path / "run")
-    plain, filtered = ablations.score(tmp_path / "run", data, "val1.txt", points=30,
-                                      filter_k=6, filter_angle=40.0)
+    plain, filtered, _ = ablations.score(tmp_path / "run", data, "val1.txt", points=30,
+                                         filter_k=6, filter_angle=40.0)
     cloud = read_pcpnet_cloud(data, "capsule100k_noise_white_1.00e-02", require_normals=True)
     query = cloud.pidx[:30]
     alone = run_network(model, cloud.points, query).normals
@@ -118,3 +120,34 @@ def test_the_filter_score_is_the_whole_cloud_prediction_at_the_scored_points(tmp
         rmse_deg(whole, cloud.normals[query]), abs=1e-4)
     assert filtered["capsule100k_noise_white_1.00e-02"] != pytest.approx(
         plain["capsule100k_noise_white_1.00e-02"], abs=1e-3)
+
+
+def test_the_view_score_is_the_whole_cloud_prediction_with_the_view(tmp_path):
+    """`score` with the view: at the scored points, the normals equal those of a whole-cloud
+    prediction with the view and the filter on (the view's threshold the model's own)."""
+    from jaxnormals.datasets.builtin import ensure_builtin
+    from jaxnormals.inference import cloud_normals, export_model, random_model
+    from jaxnormals.io import read_pcpnet_cloud
+    from jaxnormals.metrics import rmse_deg
+    from jaxnormals.options import options_from
+
+    data = ensure_builtin(tmp_path / "data", num_points=1500, num_pidx=40, progress=False)
+    name = "capsule100k_noise_white_1.00e-02"
+    (data / "val1.txt").write_text(name + "\n")
+    config = cfg.override(cfg.load_preset(ROOT / "configs" / "tiny.py"),
+                          ["model.scales=0.03,0.05", "model.neighbourhood=knn",
+                           "model.neighbours=16,32", "inference.denoise_min_weight=0"])
+    model = random_model(config, seed=3)
+    export_model(model, tmp_path / "run")
+    plain, filtered, viewed = ablations.score(tmp_path / "run", data, "val1.txt", points=30,
+                                              filter_k=6, filter_angle=40.0, view_k=12)
+    cloud = read_pcpnet_cloud(data, name, require_normals=True)
+    query = cloud.pidx[:30]
+    options = options_from(preset="exact", settings=[
+        "inference.filter_neighbours=6", "inference.filter_angle=40",
+        "inference.denoise_neighbours=12"])
+    whole = cloud_normals(model, cloud.points, options).normals[query]
+    assert viewed[name] == pytest.approx(rmse_deg(whole, cloud.normals[query]), abs=1e-4)
+    assert viewed[name] != pytest.approx(filtered[name], abs=1e-3)
+    assert ablations.score(tmp_path / "run", data, "val1.txt", points=30, filter_k=6,
+                           filter_angle=40.0)[2] is None
