@@ -248,6 +248,10 @@ class InferenceConfig:
     # have 64; the fast preset sets 0).
     denoise_neighbours: int = 0
     denoise_min_weight: float = 0.99
+    # 1: the view at every point where it runs; s > 1: at every s-th point of the cloud
+    # tree's leaf order, shared to the others from their nearest such points where those
+    # agree (inference.denoising; about 1/s of the view's network).
+    denoise_stride: int = 1
     # The network's compute dtype in prediction: "model" (model.dtype), "float32",
     # "bfloat16", or "auto": bfloat16 where the hardware has fast bf16 matmuls (a GPU or TPU,
     # a CPU with AMX or AVX512-BF16), else float32 (inference.prediction.compute_dtype).
@@ -460,6 +464,9 @@ def validate_inference(i: InferenceConfig) -> InferenceConfig:
     if not 0 <= i.denoise_min_weight < 1:
         raise ConfigError(f"inference.denoise_min_weight must be in [0, 1), got "
                           f"{i.denoise_min_weight}")
+    if i.denoise_stride < 1:
+        raise ConfigError(f"inference.denoise_stride must be >= 1 (1 = the view at every "
+                          f"point), got {i.denoise_stride}")
     if not 0 < i.filter_angle < 90:
         raise ConfigError(f"inference.filter_angle must be in (0, 90) degrees, got "
                           f"{i.filter_angle}")

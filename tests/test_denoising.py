@@ -152,7 +152,62 @@ def test_the_fast_preset_and_ball_patches_leave_the_view_out(tiny, tiny_knn):
     ("inference.denoise_neighbours=-1", "denoise_neighbours must be 0 (off) or >= 3"),
     ("inference.denoise_neighbours=2", "denoise_neighbours must be 0 (off) or >= 3"),
     ("inference.denoise_min_weight=1", r"denoise_min_weight must be in \[0, 1\)"),
+    ("inference.denoise_stride=0", r"denoise_stride must be >= 1 \(1 = the view at every"),
 ])
 def test_out_of_range_view_settings_are_refused(tiny_knn, setting, message):
     with pytest.raises(InputError, match=message.replace("(off)", r"\(off\)")):
         predict_with(tiny_knn, plane_cloud(200), None, setting)
+
+
+def _shared_views(points, tree, full_view, query, stride):
+    """The view rule of `denoising.View` with ``denoise_stride`` = `stride`, recomputed from
+    the view at every point (`full_view`, (N, 3)): an anchor's own, else the aligned mean of
+    its nearest anchors' where they agree, else its own. Returns ((M, 3), (M,) shared)."""
+    rank = np.empty(tree.n, dtype=np.int64)
+    rank[tree.indices] = np.arange(tree.n)
+    anchors = np.flatnonzero(rank % stride == 0)
+    _, near = cKDTree(points[anchors]).query(points[query], k=denoising.SHARE_NEIGHBOURS)
+    out = np.empty((query.size, 3))
+    shared = np.zeros(query.size, dtype=bool)
+    for i, (q, nb) in enumerate(zip(query, near, strict=True)):
+        views = full_view[anchors[nb]].astype(np.float64)
+        views[views @ views[0] < 0] *= -1
+        mean = views.sum(axis=0) / np.linalg.norm(views.sum(axis=0))
+        agree = np.min(views @ mean) >= np.cos(np.radians(denoising.SHARE_ANGLE))
+        shared[i] = agree and rank[q] % stride != 0
+        out[i] = mean if shared[i] else full_view[q]
+    return out, shared
+
+
+def test_a_strided_view_runs_at_anchors_and_shares_their_mean_where_they_agree(tiny_knn):
+    pts = _noisy_plane(1500, seed=2, noise=0.01)
+    plain = predict_with(tiny_knn, pts, None, *NO_TIERS)
+    strided = predict_with(tiny_knn, pts, None, *NO_TIERS, *VIEW,
+                           "inference.denoise_stride=8")
+    tree = cKDTree(pts)
+    full_view = inference.run_network(
+        tiny_knn, denoising.projected_cloud(pts, tree, 16)).normals
+    views, shared = _shared_views(pts, tree, full_view, np.arange(len(pts)), 8)
+    # Both branches are exercised: shared means, and points of their own view.
+    assert 0.2 < shared.mean() < 0.95
+    np.testing.assert_allclose(
+        strided.normals, denoising.blend(plain.normals, views, np.ones(len(pts))), atol=1e-5)
+    line = strided.summary["stages"][-1]
+    assert "its network at every 8th point, shared to the others, on " in line
+    # The rule is the cloud's: a sparse query gets the same normals as the whole cloud.
+    query = np.array([1400, 5, 777, 6, 300])
+    sparse = predict_with(tiny_knn, pts, query, *NO_TIERS, *VIEW, "inference.denoise_stride=8")
+    np.testing.assert_allclose(sparse.normals, strided.normals[query], atol=1e-6)
+
+
+def test_a_strided_view_is_the_same_in_the_evaluation(tiny_knn):
+    on = dataclasses.replace(_with_view(tiny_knn), config=dataclasses.replace(
+        tiny_knn.config, inference=dataclasses.replace(
+            _with_view(tiny_knn).config.inference, denoise_stride=4)))
+    pts = _noisy_plane().astype(np.float32)
+    cloud = PCPNetShape(name="plane", points=pts, normals=None, curvatures=None, pidx=None)
+    query = np.array([3, 500, 1100, 20])
+    np.testing.assert_allclose(
+        model_method(on).predict(EvalCloud(cloud, query)).normals,
+        predict_with(on, pts, query, preset="exact").normals, atol=1e-6)
+    assert model_method(on).fingerprint["denoise"] == [16, 0.99, 4]

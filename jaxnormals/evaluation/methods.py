@@ -339,6 +339,8 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
                         "complete"]
     if settings.denoise_neighbours > 0 and mc.neighbourhood == "knn":
         fp["denoise"] = [int(settings.denoise_neighbours), float(settings.denoise_min_weight)]
+        if settings.denoise_stride != 1:  # absent for 1, so that earlier results stay valid
+            fp["denoise"].append(int(settings.denoise_stride))
     if settings.frame_flips != 1:  # absent for 1, so that earlier results stay valid
         fp["frame_flips"] = int(settings.frame_flips)
         if settings.frame_scales:

@@ -139,10 +139,10 @@ class _Run:
     # (query.size,) filtering.filter_weight where the network ran, else 0
     # (the neighbour filter's blend; `network` fills it).
     large_weight: np.ndarray | None = None
-    # The denoised view (inference.denoising): on, its sampler once built, and the number of
-    # query points it ran at.
+    # The denoised view (inference.denoising): on, the cloud's View once built, and the number
+    # of query points it joined.
     denoised: bool = False
-    view_sampler: PatchSampler | None = None
+    denoised_view: denoising.View | None = None
     viewed: int = 0
 
     def view(self, query: np.ndarray, normals: np.ndarray, weight: np.ndarray) -> np.ndarray:
@@ -151,9 +151,9 @@ class _Run:
         if not self.denoised:
             return normals
         hood = self.options.neighbourhood
-        normals, self.view_sampler = denoising.with_view(
+        normals, self.denoised_view = denoising.with_view(
             self.model, self.sampler, query, normals, weight, self.settings,
-            view_sampler=self.view_sampler, batch_size=self.options.batch_size,
+            view=self.denoised_view, batch_size=self.options.batch_size,
             seed=self.options.seed, name=self.name, radius=hood.radius,
             neighbours=hood.neighbours)
         return normals
@@ -491,10 +491,14 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
 
 def _view_line(run: _Run, settings: InferenceConfig) -> str:
     share = run.viewed / run.query.size
+    shared = ""
+    if settings.denoise_stride > 1 and run.denoised_view is not None:
+        shared = (f"; its network at every {_ordinal(settings.denoise_stride)} point, shared "
+                  f"to the others, on {_percent(run.denoised_view.runs / run.query.size)}")
     return (f"denoised view: {_percent(share)} (the network also on the cloud projected onto "
             f"the planes of {settings.denoise_neighbours} nearest points, averaged in by the "
             f"gate's weight of the larger scales where it is above "
-            f"{settings.denoise_min_weight:g})")
+            f"{settings.denoise_min_weight:g}{shared})")
 
 
 def _filter_line(complete: np.ndarray, large_weight: np.ndarray,
