@@ -250,7 +250,7 @@ class InferenceConfig:
     denoise_min_weight: float = 0.99
     # 1: the view at every point where it runs; s > 1: at every s-th point of the cloud
     # tree's leaf order, shared to the others from their nearest such points where those
-    # agree (inference.denoising; about 1/s of the view's network).
+    # agree (inference.denoising; fewer of the view's network rows where it joins most).
     denoise_stride: int = 1
     # The network's compute dtype in prediction: "model" (model.dtype), "float32",
     # "bfloat16", or "auto": bfloat16 where the hardware has fast bf16 matmuls (a GPU or TPU,

@@ -492,9 +492,12 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
 def _view_line(run: _Run, settings: InferenceConfig) -> str:
     share = run.viewed / run.query.size
     shared = ""
-    if settings.denoise_stride > 1 and run.denoised_view is not None:
-        shared = (f"; its network at every {_ordinal(settings.denoise_stride)} point, shared "
-                  f"to the others, on {_percent(run.denoised_view.runs / run.query.size)}")
+    if settings.denoise_stride > 1:
+        shared = (f"; its network at every {_ordinal(settings.denoise_stride)} point, "
+                  f"shared to the others")
+        # Each process counts its own rows' view only: the share is said in one process.
+        if run.denoised_view is not None and not run.split:
+            shared += f", on {_percent(run.denoised_view.runs / run.query.size)}"
     return (f"denoised view: {_percent(share)} (the network also on the cloud projected onto "
             f"the planes of {settings.denoise_neighbours} nearest points, averaged in by the "
             f"gate's weight of the larger scales where it is above "
