@@ -38,6 +38,7 @@ from scipy.spatial import cKDTree
 
 from jaxnormals import baselines
 from jaxnormals.config import InferenceConfig
+from jaxnormals.inference import sharing
 from jaxnormals.inference.models import Model
 from jaxnormals.inference.prediction import run_network
 from jaxnormals.sampling import PatchSampler
@@ -123,7 +124,8 @@ class View:
         stride = settings.denoise_stride
         if stride == 1:
             return cls(view_sampler, sampler.points)
-        anchors = np.flatnonzero(sampler.leaf_rank % stride == 0)
+        anchors = sharing.anchor_positions(sampler.tree, np.arange(sampler.num_cloud_points),
+                                           stride)
         return cls(view_sampler, sampler.points, anchors, cKDTree(sampler.points[anchors]),
                    np.full((anchors.size, 3), np.nan, np.float32))
 
@@ -151,13 +153,9 @@ class View:
         if missing.size:
             self.normals[missing] = self._network(model, self.anchors[missing], settings,
                                                   batch_size, seed, name)
-        views = self.normals[near].astype(np.float64)                 # (M, k, 3)
-        views *= np.where(np.sum(views * views[:, :1], axis=2, keepdims=True) < 0, -1.0, 1.0)
-        mean = views.sum(axis=1)  # never zero: every view has a dot >= 0 with the first
-        mean /= np.linalg.norm(mean, axis=1, keepdims=True)
-        agree = np.min(np.sum(views * mean[:, None], axis=2), axis=1) >= np.cos(
-            np.radians(SHARE_ANGLE))
-        out = mean.astype(np.float32)
+        # The shared tier's test: the mean aligned to the nearest, every one within the angle.
+        out, counts, min_cosine = sharing.agreement(self.normals, near)
+        agree = sharing.agrees(counts, min_cosine, min_anchors=1, max_angle=SHARE_ANGLE)
         # An anchor's view is its own; a point whose anchors disagree gets its own too.
         position = np.searchsorted(self.anchors, centres)
         is_anchor = self.anchors[np.minimum(position, self.anchors.size - 1)] == centres

@@ -33,8 +33,8 @@ from scipy.spatial import cKDTree
 from jaxnormals.errors import InputError
 from jaxnormals.sampling import tree_order
 
-__all__ = ["SHARE_PIECE", "agrees", "anchor_agreement", "anchor_positions", "predict_shared",
-           "share_flat", "share_from_anchors"]
+__all__ = ["SHARE_PIECE", "agreement", "agrees", "anchor_agreement", "anchor_positions",
+           "predict_shared", "share_flat", "share_from_anchors"]
 
 # Points per piece of the tier (one cKDTree query, one agreement test, two network calls):
 # as fast as larger pieces, at a lower peak memory (the figures: bench/README.md, "Figures
@@ -82,8 +82,8 @@ def _pieces_between(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
                                workers=workers)[1].reshape(rows.size, neighbours)
 
 
-def _agreement(normals: np.ndarray, anchor_row: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def agreement(normals: np.ndarray, anchor_row: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(R, 3) normals and (P, k) rows into them (-1: no anchor there) -> (P, 3) the
     sign-aligned unit mean of each row's anchors (zero where none), (P,) int32 counts, (P,)
     float32 the smallest |cosine| of an anchor's normal to the mean (1 where none)."""
@@ -141,7 +141,7 @@ def anchor_agreement(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
         rows = order[start:start + SHARE_PIECE]
         _, near = tree.query(points[centres[rows]], k=neighbours, workers=workers)
         anchor_row = row_of_point[near.reshape(rows.size, neighbours)]
-        means[rows], counts[rows], min_cosine[rows] = _agreement(anchor_normals, anchor_row)
+        means[rows], counts[rows], min_cosine[rows] = agreement(anchor_normals, anchor_row)
     return means, counts, min_cosine
 
 
@@ -212,7 +212,7 @@ def predict_shared(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
         if needed.size:
             normals[needed] = network(needed)
             known[needed] = True
-        mean, counts, min_cosine = _agreement(normals, anchor_row)
+        mean, counts, min_cosine = agreement(normals, anchor_row)
         del anchor_row
         agree = agrees(counts, min_cosine, min_anchors=min_anchors, max_angle=max_angle)
         normals[rows[agree]] = mean[agree]
@@ -232,7 +232,7 @@ def share_flat(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
                flat_pca: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], *,
                stride: int, neighbours: int, min_anchors: int, max_angle: float,
                on_shared: Callable[[int], None] | None = None, workers: int = -1
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A flat-PCA test shared from anchors: which of `centres` are flat, and their normals.
 
     `flat_pca` runs at the anchors (`anchor_positions`); each other point looks at the
@@ -270,7 +270,7 @@ def share_flat(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
     flat_of_point = _position_of_point(tree.n, centres, anchors[flat[anchors]])
     for rows, near in _pieces_between(points, tree, centres, anchors, neighbours, workers):
         anchor_count = (anchor_of_point[near] >= 0).sum(axis=1)
-        mean, flat_count, min_cosine = _agreement(normals, flat_of_point[near])
+        mean, flat_count, min_cosine = agreement(normals, flat_of_point[near])
         del near
         take = (2 * flat_count > anchor_count) & agrees(flat_count, min_cosine,
                                                         min_anchors=min_anchors,
