@@ -162,21 +162,23 @@ def test_out_of_range_view_settings_are_refused(tiny_knn, setting, message):
 def _shared_views(points, tree, full_view, query, stride):
     """The view rule of `denoising.View` with ``denoise_stride`` = `stride`, recomputed from
     the view at every point (`full_view`, (N, 3)): an anchor's own, else the aligned mean of
-    its nearest anchors' where they agree, else its own. Returns ((M, 3), (M,) shared)."""
+    its nearest anchors' where they agree, else its own. Returns ((M, 3), (M,) shared,
+    (M,) margin): margin is the smallest cosine to the mean less the angle test's cosine."""
     rank = np.empty(tree.n, dtype=np.int64)
     rank[tree.indices] = np.arange(tree.n)
     anchors = np.flatnonzero(rank % stride == 0)
     _, near = cKDTree(points[anchors]).query(points[query], k=denoising.SHARE_NEIGHBOURS)
     out = np.empty((query.size, 3))
     shared = np.zeros(query.size, dtype=bool)
+    margin = np.empty(query.size)
     for i, (q, nb) in enumerate(zip(query, near, strict=True)):
         views = full_view[anchors[nb]].astype(np.float64)
         views[views @ views[0] < 0] *= -1
         mean = views.sum(axis=0) / np.linalg.norm(views.sum(axis=0))
-        agree = np.min(views @ mean) >= np.cos(np.radians(denoising.SHARE_ANGLE))
-        shared[i] = agree and rank[q] % stride != 0
+        margin[i] = np.min(views @ mean) - np.cos(np.radians(denoising.SHARE_ANGLE))
+        shared[i] = margin[i] >= 0 and rank[q] % stride != 0
         out[i] = mean if shared[i] else full_view[q]
-    return out, shared
+    return out, shared, margin
 
 
 def test_a_strided_view_runs_at_anchors_and_shares_their_mean_where_they_agree(tiny_knn):
@@ -187,11 +189,17 @@ def test_a_strided_view_runs_at_anchors_and_shares_their_mean_where_they_agree(t
     tree = cKDTree(pts)
     full_view = inference.run_network(
         tiny_knn, denoising.projected_cloud(pts, tree, 16)).normals
-    views, shared = _shared_views(pts, tree, full_view, np.arange(len(pts)), 8)
+    views, shared, margin = _shared_views(pts, tree, full_view, np.arange(len(pts)), 8)
     # Both branches are exercised: shared means, and points of their own view.
     assert 0.2 < shared.mean() < 0.95
+    # The anchors' views are batched differently from `full_view`'s, so on another CPU a
+    # point whose test lies within float32 rounding of the angle could go either way:
+    # such points are left out (none on the machines measured so far; at most a few).
+    decided = np.abs(margin) > 1e-5
+    assert decided.mean() > 0.99
     np.testing.assert_allclose(
-        strided.normals, denoising.blend(plain.normals, views, np.ones(len(pts))), atol=1e-5)
+        strided.normals[decided],
+        denoising.blend(plain.normals, views, np.ones(len(pts)))[decided], atol=1e-5)
     line = strided.summary["stages"][-1]
     assert "its network at every 8th point, shared to the others, on " in line
     # The rule is the cloud's: a sparse query gets the same normals as the whole cloud.
