@@ -200,8 +200,11 @@ def printed(proc: subprocess.CompletedProcess) -> list[str]:
      "--set", "inference.filter_neighbours=8"],
     ["--neighbourhood", "knn:40", "--set", "inference.wide_variation=0.05",
      "--set", "inference.share_angle=20"],
+    ["--neighbourhood", "knn:40", "--set", "inference.denoise_neighbours=16",
+     "--set", "inference.denoise_stride=4"],
     ["--neighbourhood", "knn:40"]],
-    ids=["bbox-fast", "knn-shared", "knn-shared-filter", "knn-wide-shared", "knn"])
+    ids=["bbox-fast", "knn-shared", "knn-shared-filter", "knn-wide-shared", "knn-view-stride",
+         "knn"])
 def test_two_processes_predict_one_cloud_as_one_process(exported, tmp_path, extra, capsys):
     cloud = tmp_path / "cloud.xyz"
     np.savetxt(cloud, flat_and_curved(1331), fmt="%.6f")  # uneven shares, several blocks
@@ -221,6 +224,10 @@ def test_two_processes_predict_one_cloud_as_one_process(exported, tmp_path, extr
     assert "1331 points" in printed(two[0])[1]
     if "inference.share_angle=20" in extra:  # the tier ran: anchors and shares cross
         assert ", shared " in printed(two[0])[0]
+    if "inference.denoise_stride=4" in extra:  # the view ran, its anchors across processes
+        off = tmp_path / "off.xyz"
+        assert cli_main([*common, "--set", "inference.denoise_neighbours=0", "-o", str(off)]) == 0
+        assert off.read_bytes() != (tmp_path / "one.xyz").read_bytes()
     if "inference.wide_variation=0.05" in extra and "inference.share_angle=20" in extra:
         assert ", wide PCA " in printed(two[0])[0]  # tested at anchors, shared across
 
