@@ -232,7 +232,7 @@ def share_flat(points: np.ndarray, tree: cKDTree, centres: np.ndarray,
                flat_pca: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], *,
                stride: int, neighbours: int, min_anchors: int, max_angle: float,
                on_shared: Callable[[int], None] | None = None, workers: int = -1
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A flat-PCA test shared from anchors: which of `centres` are flat, and their normals.
 
     `flat_pca` runs at the anchors (`anchor_positions`); each other point looks at the
