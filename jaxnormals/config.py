@@ -13,6 +13,7 @@ import importlib.util
 import inspect
 import json
 import os
+import re
 import sys
 import types
 import typing
@@ -157,6 +158,12 @@ class DataConfig:
     # their own rows. 1: one generator per batch; 0: the run's process count (resolved when
     # training starts and saved so). Runs equal one another when this value is equal.
     batch_shards: int = 0
+    # Also train on a copy of each training cloud whose name matches this regular expression
+    # ("" = none; e.g. "_noise_"), every point moved onto the PCA plane of its
+    # `projected_neighbours` nearest points and its normals kept: the smoother cloud that the
+    # denoised view (inference.denoise_neighbours) shows the network.
+    projected_match: str = ""
+    projected_neighbours: int = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -339,6 +346,15 @@ def validate(config: Config) -> Config:
         raise ConfigError(f"data.thetas {d.thetas} must have one value per scale {m.scales}")
     if d.patches_per_shape < 1:
         raise ConfigError(f"data.patches_per_shape must be >= 1, got {d.patches_per_shape}")
+    if d.projected_match:
+        try:
+            re.compile(d.projected_match)
+        except re.error as exc:
+            raise ConfigError(f"data.projected_match {d.projected_match!r} is not a regular "
+                              f"expression: {exc}") from None
+        if d.projected_neighbours < 3:
+            raise ConfigError(f"data.projected_neighbours must be >= 3 (a plane), got "
+                              f"{d.projected_neighbours}")
     if t.batch_size < 1 or t.epochs < 1:
         raise ConfigError("train.batch_size and train.epochs must be >= 1")
     if d.batch_shards < 0 or (d.batch_shards and t.batch_size % d.batch_shards):

@@ -31,6 +31,7 @@ import pytest
 import train as train_cli
 from jaxnormals import checkpoints, nets, training
 from jaxnormals import config as config_lib
+from jaxnormals.datasets import pcpnet
 from jaxnormals.errors import ConfigError, InputError
 from jaxnormals.inference import Model, export_model, load_model
 from jaxnormals.sampling import PatchBatch, TrainBatches
@@ -365,6 +366,46 @@ def test_checkpoint_interval_is_validated(builtin_data):
         training.validate(tiny_config(builtin_data, **{"train.checkpoint_every_minutes": -1}))
     with pytest.raises(ConfigError, match="scale_loss_weight must be >= 0"):
         training.validate(tiny_config(builtin_data, **{"train.scale_loss_weight": -0.5}))
+
+
+def test_projected_copies_lie_on_their_neighbours_pca_planes(small_data):
+    cfg = tiny_config(small_data, **{"data.projected_match": "_noise_",
+                                     "data.projected_neighbours": 16})
+    clouds = pcpnet.load_split(small_data, "train.txt")
+    copies = training.loop.projected_copies(cfg, clouds)
+    noisy = [c for c in clouds if "_noise_" in c.name]
+    assert 0 < len(noisy) < len(clouds)
+    assert [c.name for c in copies] == [f"{c.name}@projected" for c in noisy]
+    for source, copy in zip(noisy, copies, strict=True):
+        np.testing.assert_array_equal(copy.normals, source.normals)
+        assert copy.points.shape == source.points.shape and copy.points.dtype == np.float32
+        points = source.points.astype(np.float64)
+        for i in range(0, len(points), 97):  # brute force: the plane of the 16 nearest
+            near = points[np.argsort(np.sum((points - points[i]) ** 2, axis=1))[:16]]
+            centroid = near.mean(axis=0)
+            normal = np.linalg.svd(near - centroid)[2][-1]
+            expected = points[i] - np.dot(points[i] - centroid, normal) * normal
+            np.testing.assert_allclose(copy.points[i], expected, atol=1e-5)
+        assert np.median(np.linalg.norm(copy.points - points, axis=1)) > 1e-4  # noise removed
+    off = tiny_config(small_data)
+    assert training.loop.projected_copies(off, clouds) == []
+
+
+def test_a_run_trains_on_the_projected_copies_too(small_data, tmp_path):
+    cfg = tiny_config(small_data, **{"data.train_list": "train.txt", "data.val_list": "",
+                                     "train.epochs": 1, "data.projected_match": "_noise_"})
+    names = (small_data / "train.txt").read_text().split()
+    noisy = sum("_noise_" in n for n in names)
+    summary = training.train_and_evaluate(cfg, tmp_path / "run", progress=False)
+    assert summary["steps"] == (len(names) + noisy) * 32 // 16  # one epoch, 32 patches each
+
+
+def test_projected_copies_are_validated(builtin_data):
+    with pytest.raises(ConfigError, match="projected_match"):
+        training.validate(tiny_config(builtin_data, **{"data.projected_match": "(noise"}))
+    with pytest.raises(ConfigError, match="projected_neighbours must be >= 3"):
+        training.validate(tiny_config(builtin_data, **{"data.projected_match": "_noise_",
+                                                       "data.projected_neighbours": 2}))
 
 
 # --- runs stopped in this process: Ctrl-C, SIGTERM, a crash ---------------------------------

@@ -16,6 +16,7 @@ import itertools
 import json
 import math
 import os
+import re
 import signal
 import time
 from collections.abc import Iterator, Sequence
@@ -26,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
+from scipy.spatial import cKDTree
 from tqdm.auto import tqdm
 
 from jaxnormals import checkpoints, distributed, nets
@@ -33,7 +35,8 @@ from jaxnormals.checkpoints import RunPaths
 from jaxnormals.config import HEAD_FIELDS, Config, same_network, same_parameters, validate
 from jaxnormals.datasets import pcpnet
 from jaxnormals.errors import CheckpointError, ConfigError, JaxNormalsError
-from jaxnormals.inference import Model, run_network
+from jaxnormals.inference import Model, denoising, run_network
+from jaxnormals.io.pcpnet import PCPNetShape
 from jaxnormals.metrics import rmse_deg
 from jaxnormals.sampling import PatchBatch, PatchSampler, TrainBatches, prefetch
 from jaxnormals.training.progress import LoopState, Schedule
@@ -66,6 +69,28 @@ def resolve_data_dir(config: Config) -> Path:
     if not path.is_dir():
         raise ConfigError(f"data folder {path} does not exist (data.data_dir / --data)")
     return path
+
+
+def projected_copies(config: Config, clouds: Sequence[PCPNetShape]) -> list[PCPNetShape]:
+    """A copy of each cloud whose name matches `data.projected_match`, named
+    ``<name>@projected``, with every point moved onto the PCA plane of its
+    `data.projected_neighbours` nearest points (the denoised view's cloud,
+    `inference.denoising.projected_cloud`) and its normals, unchanged, as the targets; none
+    when the match is empty. Points stay float32 (N, 3), in the cloud's units."""
+    d = config.data
+    if not d.projected_match:
+        return []
+    pattern = re.compile(d.projected_match)
+    chosen = [c for c in clouds if pattern.search(c.name)]
+    copies = []
+    for cloud in tqdm(chosen, desc="projected copies", unit="cloud", leave=False,
+                      disable=not chosen or jax.process_index() != 0):
+        points = np.asarray(cloud.points, np.float64)
+        projected = denoising.projected_cloud(points, cKDTree(points), d.projected_neighbours,
+                                              name=cloud.name)
+        copies.append(dataclasses.replace(cloud, name=f"{cloud.name}@projected",
+                                          points=projected.astype(np.float32), pidx=None))
+    return copies
 
 
 def make_samplers(config: Config, clouds) -> list[PatchSampler]:
@@ -234,6 +259,7 @@ def _train(config: Config, paths: RunPaths, *, resume: bool, progress: bool,
     t, d = config.train, config.data
     data_dir = resolve_data_dir(config)
     train_clouds = pcpnet.load_split(data_dir, d.train_list)
+    train_clouds += projected_copies(config, train_clouds)
     val_clouds = pcpnet.load_split(data_dir, d.val_list) if d.val_list else []
     samplers = make_samplers(config, train_clouds)
     schedule = Schedule.of(config, num_shapes=len(samplers))
