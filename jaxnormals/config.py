@@ -247,6 +247,12 @@ class InferenceConfig:
     # 0 = off (a new model's default; the shipped weights have 12; the fast preset sets 0).
     filter_neighbours: int = 0
     filter_angle: float = 25.0
+    # Where a query point's filter weight is above filter_complete_weight and its
+    # filter_neighbours nearest points are not all in the query (a sparse query, such as a
+    # benchmark's .pidx points), the missing ones are predicted too, by the same stages, so
+    # that the filter moves it as on a whole cloud (up to filter_neighbours more points for
+    # each such point). 0 = off: a sparse query's points keep the network's normals.
+    filter_complete_weight: float = 0.0
     # The denoised view (knn models; inference.denoising): where the gate gives the scales
     # after the first more than denoise_min_weight (noisy surfaces), the network also runs,
     # in one PCA frame, on the cloud with every point moved onto the PCA plane of its
@@ -483,6 +489,9 @@ def validate_inference(i: InferenceConfig) -> InferenceConfig:
     if i.denoise_stride < 1:
         raise ConfigError(f"inference.denoise_stride must be >= 1 (1 = the view at every "
                           f"point), got {i.denoise_stride}")
+    if not 0 <= i.filter_complete_weight < 1:
+        raise ConfigError(f"inference.filter_complete_weight must be in [0, 1) (0 = off), "
+                          f"got {i.filter_complete_weight}")
     if not 0 < i.filter_angle < 90:
         raise ConfigError(f"inference.filter_angle must be in (0, 90) degrees, got "
                           f"{i.filter_angle}")

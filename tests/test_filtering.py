@@ -1,6 +1,7 @@
 """The neighbour filter (inference.filtering) and its stage in inference.cloud_normals."""
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -82,6 +83,69 @@ def test_the_stage_is_the_rule_where_the_query_holds_every_neighbour(tiny_knn):
     np.testing.assert_array_equal(part.normals[~complete], plain.normals[asked[~complete]])
 
 
+COMPLETE = ("inference.filter_complete_weight=0.5",)
+
+
+def test_missing_neighbours_are_those_outside_the_query_of_the_points_above_the_weight():
+    points = np.arange(10.0)[:, None] * np.array([[1.0, 0.0, 0.0]])  # a line, 1 apart
+    tree = cKDTree(points)
+    query, weight = np.array([2, 3, 8]), np.array([0.9, 0.9, 0.1])
+    np.testing.assert_array_equal(
+        filtering.missing_neighbours(tree, points, query, weight, 2, 0.5), [1, 4])
+    np.testing.assert_array_equal(
+        filtering.missing_neighbours(tree, points, query, weight, 2, 0.05), [1, 4, 7, 9])
+    every = np.arange(10)
+    assert filtering.missing_neighbours(tree, points, every, np.ones(10), 2, 0.5).size == 0
+
+
+def test_a_completed_sparse_query_is_filtered_as_the_whole_cloud(tiny_knn):
+    pts = _noisy_plane()
+    whole = predict_with(tiny_knn, pts, None, *NO_TIERS, *FILTER)
+    query = np.array([5, 700, 3, 1499, 5])
+    sparse = predict_with(tiny_knn, pts, query, *NO_TIERS, *FILTER, *COMPLETE)
+    # One scale: the weight is 1 everywhere, so every asked point is completed.
+    np.testing.assert_allclose(sparse.normals, whole.normals[query], atol=1e-6)
+    plain = predict_with(tiny_knn, pts, query, *NO_TIERS, *FILTER)
+    assert np.abs(np.sum(sparse.normals * plain.normals, axis=1)).min() < 0.9999
+    added = np.setdiff1d(filtering.neighbour_rows(cKDTree(pts), pts, query, 8), query).size
+    assert f"were predicted too: {added} more points" in sparse.summary["stages"][-1]
+    assert sparse.summary["stages"][-1].startswith("filter: 100% ")
+    assert sparse.sources.shape == (5,)
+
+
+def test_only_the_points_above_the_weight_are_completed():
+    config = validate(dataclasses.replace(Config(), model=tiny_model_config(
+        scales=(0.03, 0.05), neighbourhood="knn", neighbours=(24, 48))))
+    model = inference.random_model(config, seed=1)
+    pts = _noisy_plane(900)
+    weight = filtering.filter_weight(inference.run_network(model, pts).scale_weights)
+    query = np.arange(0, 900, 9)
+    above = weight[query] > 0.5
+    assert 0 < above.sum() < query.size  # an untrained gate: mixed weights
+    whole = predict_with(model, pts, None, *NO_TIERS, *FILTER)
+    plain = predict_with(model, pts, query, *NO_TIERS, *FILTER)
+    sparse = predict_with(model, pts, query, *NO_TIERS, *FILTER, *COMPLETE)
+    np.testing.assert_allclose(sparse.normals[above], whole.normals[query[above]], atol=1e-6)
+    np.testing.assert_array_equal(sparse.normals[~above], plain.normals[~above])
+
+
+def test_evaluation_completes_a_sparse_query_as_the_exact_preset_does(tiny_knn):
+    from jaxnormals.evaluation.methods import EvalCloud
+    from jaxnormals.io.pcpnet import PCPNetShape
+
+    on = dataclasses.replace(tiny_knn, config=dataclasses.replace(
+        tiny_knn.config, inference=dataclasses.replace(
+            tiny_knn.config.inference, filter_neighbours=8, filter_complete_weight=0.5)))
+    pts = _noisy_plane().astype(np.float32)
+    cloud = PCPNetShape(name="plane", points=pts, normals=None, curvatures=None, pidx=None)
+    sparse = np.array([3, 500, 1200])
+    method = model_method(on)
+    np.testing.assert_allclose(
+        method.predict(EvalCloud(cloud, sparse)).normals,
+        predict_with(on, pts, None, preset="exact").normals[sparse], atol=1e-6)
+    assert method.fingerprint["filter"] == [8, 25.0, "complete", 0.5]
+
+
 @pytest.mark.parametrize("neighbours", [(24, 48), (16, 32, 64)], ids=["two", "three"])
 def test_each_point_moves_by_the_gate_weight_of_the_larger_scales(neighbours):
     scales = (0.03, 0.05, 0.07)[:len(neighbours)]
@@ -117,9 +181,11 @@ def test_normals_from_a_classical_stage_are_left_as_they_are(tiny_knn):
     ("inference.filter_neighbours=-1", "filter_neighbours must be >= 0"),
     ("inference.filter_angle=0", "filter_angle must be in (0, 90)"),
     ("inference.filter_angle=90", "filter_angle must be in (0, 90)"),
+    ("inference.filter_complete_weight=1", "filter_complete_weight must be in [0, 1)"),
+    ("inference.filter_complete_weight=-0.1", "filter_complete_weight must be in [0, 1)"),
 ])
 def test_out_of_range_filter_settings_are_refused(tiny_knn, setting, message):
-    with pytest.raises(InputError, match=message.replace("(", r"\(").replace(")", r"\)")):
+    with pytest.raises(InputError, match=re.escape(message)):
         predict_with(tiny_knn, plane_cloud(200), None, setting)
 
 

@@ -275,9 +275,11 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
     evaluated point), with the denoised view averaged in where ``inference.denoise_neighbours``
     is on (`inference.denoising`, as the network stage runs it); a model whose
     ``inference.filter_neighbours`` is on then gets the
-    neighbour filter (`inference.filtering.filter_query`) as ``inference.cloud_normals``
+    neighbour filter (`inference.filtering.filter_completed`) as ``inference.cloud_normals``
     runs it with the exact preset: where a point's nearest points are all evaluated too
-    (``--all-points``), not at a sparse ``.pidx`` query. The cloud's ground-truth normals
+    (``--all-points``), and at a sparse ``.pidx`` query's points whose weight is above
+    ``inference.filter_complete_weight`` (their missing neighbours predicted the same way),
+    else not. The cloud's ground-truth normals
     are passed along (when it has them and M <= ``MAX_PLANE_POINTS``) so that the LPFC
     labels and point logits come back for the plane-classification accuracy.
 
@@ -306,15 +308,33 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         sampler = model.sampler(points, gt, name=ec.cloud.name)
         pred = inference.run_network(model, points, query, normals=gt, batch_size=batch_size,
                                      seed=seed, name=ec.cloud.name, sampler=sampler)
-        normals, weight = pred.normals, filtering.filter_weight(pred.scale_weights)
-        if denoising.runs_on(settings.denoise_neighbours, sampler.neighbourhood, len(points)):
-            normals, _ = denoising.with_view(model, sampler, query, normals, weight, settings,
-                                             batch_size=batch_size, seed=seed,
-                                             name=ec.cloud.name)
+        viewed = denoising.runs_on(settings.denoise_neighbours, sampler.neighbourhood,
+                                   len(points))
+        view = None
+
+        def network(at: np.ndarray, pred) -> tuple[np.ndarray, np.ndarray]:
+            """The network's `pred` at cloud indices `at`, with the denoised view averaged
+            in: (normals, filter weights)."""
+            nonlocal view
+            normals, weight = pred.normals, filtering.filter_weight(pred.scale_weights)
+            if viewed:
+                normals, view = denoising.with_view(model, sampler, at, normals, weight,
+                                                    settings, view=view,
+                                                    batch_size=batch_size, seed=seed,
+                                                    name=ec.cloud.name)
+            return normals, weight
+
+        def neighbours(extra: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return network(extra, inference.run_network(
+                model, points, extra, batch_size=batch_size, seed=seed, name=ec.cloud.name,
+                sampler=sampler))
+
+        normals, weight = network(query, pred)
         if filtering.runs_on(settings.filter_neighbours, sampler.neighbourhood, len(points)):
-            normals, _ = filtering.filter_query(
+            normals, _, _ = filtering.filter_completed(
                 sampler.tree, sampler.points, query, normals, weight,
-                settings.filter_neighbours, settings.filter_angle)
+                settings.filter_neighbours, settings.filter_angle,
+                settings.filter_complete_weight, neighbours)
         return MethodOutput(normals=normals, selected_scale=pred.selected_scale,
                             point_logits=pred.point_logits, plane_labels=pred.plane_labels)
 
@@ -337,6 +357,8 @@ def model_method(model: Any, *, name: str | None = None, source: str | os.PathLi
         # earlier stage, which predicted the neighbours of a sparse query, do not match).
         fp["filter"] = [int(settings.filter_neighbours), float(settings.filter_angle),
                         "complete"]
+        if settings.filter_complete_weight > 0:  # absent for 0: earlier results stay valid
+            fp["filter"].append(float(settings.filter_complete_weight))
     if settings.denoise_neighbours > 0 and mc.neighbourhood == "knn":
         fp["denoise"] = [int(settings.denoise_neighbours), float(settings.denoise_min_weight)]
         if settings.denoise_stride != 1:  # absent for 1, so that earlier results stay valid

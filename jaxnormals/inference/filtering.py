@@ -11,15 +11,19 @@ noise):
     filtered_p = unit(w_p * mean_p + (1 - w_p) * n_p)
 
 Points whose normal did not come from the network (flat PCA, shared) have w = 0 and keep
-theirs. The filter reads only normals the query computes anyway (`filter_query`): a point is
-filtered where its k nearest cloud points are all in the query (every point of a whole
-cloud), and keeps its normal elsewhere (a sparse query, such as a benchmark's `.pidx`
-points, the edge of a cropped query), so it never adds a patch. The figures that chose it
+theirs. `filter_query` reads only normals the query computes anyway: a point is filtered
+where its k nearest cloud points are all in the query (every point of a whole cloud), and
+keeps its normal elsewhere (a sparse query, such as a benchmark's `.pidx` points, the edge of
+a cropped query). `filter_completed` first predicts the missing neighbours of the points
+whose weight is above a threshold (`inference.filter_complete_weight`), so that a sparse
+query's noisy points are filtered as a whole cloud's are. The figures that chose the filter
 (MODEL_CARD.md, "After stage 11") are from `bench/inference_variants.py`, which computes the
 same rule.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -118,3 +122,53 @@ def filter_query(tree: cKDTree, points: np.ndarray, query: np.ndarray, normals: 
         out[rows] = filter_normals(normals[rows], normals[around], weight[rows], max_angle)
         complete[rows] = True
     return out, complete
+
+
+def missing_neighbours(tree: cKDTree, points: np.ndarray, query: np.ndarray,
+                       weight: np.ndarray, k: int, min_weight: float, *, piece: int = 65_536
+                       ) -> np.ndarray:
+    """(P,) sorted int64 cloud indices outside `query` (M,) among the `k` nearest cloud points
+    of the query points whose `weight` (M,) is above `min_weight`; `tree` is the cloud's
+    cKDTree over `points` (N, 3), N > k. Empty for a whole cloud."""
+    asked = np.zeros(len(points), dtype=bool)
+    asked[query] = True
+    rows = np.flatnonzero(np.asarray(weight) > min_weight)
+    if asked.all() or rows.size == 0:
+        return np.empty(0, dtype=np.int64)
+    missing = np.zeros(len(points), dtype=bool)
+    for start in range(0, rows.size, piece):
+        near = neighbour_rows(tree, points, query[rows[start:start + piece]], k)
+        missing[near[~asked[near]]] = True
+    return np.flatnonzero(missing)
+
+
+def filter_completed(tree: cKDTree, points: np.ndarray, query: np.ndarray,
+                     normals: np.ndarray, weight: np.ndarray, k: int, max_angle: float,
+                     min_weight: float,
+                     predict: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], *,
+                     piece: int = 65_536) -> tuple[np.ndarray, np.ndarray, int]:
+    """`filter_query` with the neighbourhoods of the points whose weight is above
+    `min_weight` completed first (`missing_neighbours`; nothing is added for 0).
+
+    Args:
+      tree, points, query, normals, weight, k, max_angle, piece: as `filter_query`.
+      min_weight: in [0, 1); 0 = no point is completed.
+      predict: (P,) missing cloud indices -> ((P, 3) unit normals, (P,) `filter_weight`s)
+        there, as the query's own were computed.
+    Returns:
+      ((M, 3) float32 normals, (M,) bool which points had their k nearest at hand, the number
+      of points predicted to complete them).
+    """
+    m = query.size
+    extra = (missing_neighbours(tree, points, query, weight, k, min_weight, piece=piece)
+             if min_weight > 0 else np.empty(0, dtype=np.int64))
+    if extra.size:
+        more, more_weight = predict(extra)
+        query = np.concatenate([query, extra])
+        normals = np.concatenate([np.asarray(normals, np.float32),
+                                  np.asarray(more, np.float32)])
+        weight = np.concatenate([np.asarray(weight, np.float32),
+                                 np.asarray(more_weight, np.float32)])
+    out, complete = filter_query(tree, points, query, normals, weight, k, max_angle,
+                                 piece=piece)
+    return out[:m], complete[:m], int(extra.size)

@@ -19,8 +19,10 @@ of them (returns their positions, normals and sources) and reports one line of t
                 larger scales (`denoising`; the shared tier's anchors get it too)
     filter      then, where inference.filter_neighbours > 0 (knn models; the shipped weights,
                 not the fast preset), each network normal moved towards its neighbours'
-                (`filtering`) where those are all in the query (a whole cloud: everywhere;
-                a sparse query keeps the network's normals; no patch is added)
+                (`filtering`) where those are all in the query (a whole cloud: everywhere);
+                with inference.filter_complete_weight > 0, a sparse query's points above
+                that weight have their missing neighbours answered by the stages above
+                first, else a sparse query keeps the network's normals
 
 A stage whose threshold is 0 does not run (the exact preset turns every classical stage off).
 Where the network runs, a knn model's normal is exactly the full network's: a knn patch
@@ -448,24 +450,7 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
                model=model, sampler=sampler, settings=settings, options=options,
                large_weight=np.zeros(query.size, np.float32) if filtered else None,
                denoised=denoising.runs_on(settings.denoise_neighbours, sampler.neighbourhood, n))
-    stages: list[Callable[[np.ndarray], StageResult]] = [
-        lambda left: flat_pca_stage(run, left, k=settings.fast_neighbours,
-                                    threshold=settings.fast_variation, source=FLAT_PCA),
-        lambda left: flat_pca_stage(run, left, k=settings.wide_neighbours,
-                                    threshold=settings.wide_variation, source=WIDE_PCA,
-                                    shared=True),
-        lambda left: shared_stage(run, left),
-        lambda left: network_stage(run, left),
-    ]
-    results = []
-    left = np.arange(query.size)
-    for stage in stages:
-        if left.size == 0:
-            break
-        result = stage(left)
-        results.append(result)
-        left = np.setdiff1d(left, result.taken, assume_unique=True)
-    bar.close()
+    results = _answered(run)
     tiers = [(k, t, source) for k, t, source in (
         (settings.fast_neighbours, settings.fast_variation, FLAT_PCA),
         (settings.wide_neighbours, settings.wide_variation, WIDE_PCA)) if t > 0 and n >= k]
@@ -478,15 +463,54 @@ def cloud_normals(model: Model, points: np.ndarray, options: PredictOptions | No
                else f"the cloud has fewer than {settings.denoise_neighbours} points")
         lines.append(f"denoised view: off ({why})")
     if filtered:
-        normals, complete = filtering.filter_query(
+        normals, complete, added = filtering.filter_completed(
             sampler.tree, sampler.points, query, normals, run.large_weight,
-            settings.filter_neighbours, settings.filter_angle, piece=FILTER_PIECE)
-        lines.append(_filter_line(complete, run.large_weight, settings))
+            settings.filter_neighbours, settings.filter_angle,
+            settings.filter_complete_weight, lambda extra: _neighbours_answered(run, extra),
+            piece=FILTER_PIECE)
+        lines.append(_filter_line(complete, run.large_weight, settings, added))
     elif settings.filter_neighbours > 0:  # asked for, but it cannot run here
         why = ("it needs knn patches; these are balls" if sampler.neighbourhood != "knn"
                else f"the cloud has no more than {settings.filter_neighbours} points")
         lines.append(f"filter: off ({why})")
+    bar.close()
     return _finish(normals, sources, lines, summary, tiers)
+
+
+def _answered(run: _Run) -> list[StageResult]:
+    """The stages in order on ``run.query``, each on the points the earlier ones left."""
+    settings = run.settings
+    stages: list[Callable[[np.ndarray], StageResult]] = [
+        lambda left: flat_pca_stage(run, left, k=settings.fast_neighbours,
+                                    threshold=settings.fast_variation, source=FLAT_PCA),
+        lambda left: flat_pca_stage(run, left, k=settings.wide_neighbours,
+                                    threshold=settings.wide_variation, source=WIDE_PCA,
+                                    shared=True),
+        lambda left: shared_stage(run, left),
+        lambda left: network_stage(run, left),
+    ]
+    results = []
+    left = np.arange(run.query.size)
+    for stage in stages:
+        if left.size == 0:
+            break
+        result = stage(left)
+        results.append(result)
+        left = np.setdiff1d(left, result.taken, assume_unique=True)
+    return results
+
+
+def _neighbours_answered(run: _Run, extra: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The stages at cloud indices `extra` (P,) that the neighbour filter needs and the query
+    lacks (`filtering.filter_completed`), as `run` answered its own query, with the cloud's
+    denoised view kept: ((P, 3) normals, (P,) filter weights)."""
+    run.bar.total += extra.size
+    run.bar.refresh()
+    more = dataclasses.replace(run, query=extra, viewed=0,
+                               large_weight=np.zeros(extra.size, np.float32))
+    normals, _ = _assembled(extra.size, _answered(more))
+    run.denoised_view = more.denoised_view
+    return normals, more.large_weight
 
 
 def _view_line(run: _Run, settings: InferenceConfig) -> str:
@@ -505,15 +529,20 @@ def _view_line(run: _Run, settings: InferenceConfig) -> str:
 
 
 def _filter_line(complete: np.ndarray, large_weight: np.ndarray,
-                 settings: InferenceConfig) -> str:
+                 settings: InferenceConfig, added: int = 0) -> str:
     k = settings.filter_neighbours
     if not complete.any():
         return (f"filter: 0% (no asked point has its {k} nearest points in the query: a "
                 f"sparse query keeps the network's normals)")
     moved = float(np.mean(complete & (large_weight > 0)))
+    where = f"where the {k} nearest points are all in the query"
+    if added:
+        where = (f"where the {k} nearest points are in the query or, for a weight above "
+                 f"{settings.filter_complete_weight:g}, were predicted too: {added} more "
+                 f"points")
     return (f"filter: {_percent(moved)} (towards the mean of the {k} nearest normals within "
             f"{settings.filter_angle:g} degrees, by the gate's weight of the larger scales; "
-            f"where the {k} nearest points are all in the query)")
+            f"{where})")
 
 
 def _assembled(m: int, results: list[StageResult]) -> tuple[np.ndarray, np.ndarray]:
