@@ -109,11 +109,13 @@ train knn3 --init-from $RUNS/knn2 "${KNN_64_256[@]}"
 #    weight) was chosen on
 #    validation (MODEL_CARD.md, "The denoised view"); `--preset fast` turns it off. Its
 #    network at every 8th point, shared to the others (inference.denoise_stride = 8), was
-#    chosen on validation too (MODEL_CARD.md, "Session 33").
+#    chosen on validation too (MODEL_CARD.md, "Session 33"). A sparse query's points above a
+#    filter weight of 0.99 have their 12 nearest predicted too, so that the filter moves them
+#    as on a whole cloud (inference.filter_complete_weight; MODEL_CARD.md, "Session 35").
 jaxnormals export $RUNS/knn3 -o "$SHIPPED" --set inference.fast_variation=0.004 \
     --set inference.dtype=auto --set inference.share_angle=16 \
     --set inference.filter_neighbours=12 --set inference.frame_flips=4 \
     --set inference.frame_scales=0 --set inference.frame_min_weight=0.1 \
     --set inference.frame_neighbours=56,64,72 --set inference.denoise_neighbours=64 \
-    --set inference.denoise_stride=8
+    --set inference.denoise_stride=8 --set inference.filter_complete_weight=0.99
 echo "shipped: $SHIPPED"

@@ -109,7 +109,8 @@ def test_the_shipped_export_writes_the_tuned_settings_and_leaves_the_wide_tier_o
                     "inference.share_angle=16", "inference.filter_neighbours=12",
                     "inference.frame_flips=4", "inference.frame_scales=0",
                     "inference.frame_min_weight=0.1", "inference.frame_neighbours=56,64,72",
-                    "inference.denoise_neighbours=64", "inference.denoise_stride=8"]
+                    "inference.denoise_neighbours=64", "inference.denoise_stride=8",
+                    "inference.filter_complete_weight=0.99"]
     shipped = config_lib.load_json(ROOT / "jaxnormals/weights/default/config.json")
     built = config_lib.validate(config_lib.override(
         config_lib.Config(model=shipped.model), sets))  # the frames need the model's PCA frame
@@ -121,6 +122,7 @@ def test_the_shipped_export_writes_the_tuned_settings_and_leaves_the_wide_tier_o
                 4, (0,), 0.1, (56, 64, 72))
     assert (shipped.inference.denoise_neighbours, shipped.inference.denoise_min_weight,
             shipped.inference.denoise_stride) == (64, 0.99, 8)
+    assert shipped.inference.filter_complete_weight == 0.99
 
 
 def test_bbox_recipe_reproduces_the_bbox_v1_config(tmp_path):
