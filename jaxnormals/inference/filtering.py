@@ -94,8 +94,8 @@ def filter_normals(own: np.ndarray, around: np.ndarray, weight: np.ndarray,
 
 
 def filter_query(tree: cKDTree, points: np.ndarray, query: np.ndarray, normals: np.ndarray,
-                 weight: np.ndarray, k: int, max_angle: float, *, piece: int = 65_536
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 weight: np.ndarray, k: int, max_angle: float, *, piece: int = 65_536,
+                 filtered: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The rule at every query point whose `k` nearest cloud points are all in the query.
 
     Args:
@@ -107,6 +107,8 @@ def filter_query(tree: cKDTree, points: np.ndarray, query: np.ndarray, normals: 
       k: neighbours, >= 1.
       max_angle: degrees in (0, 90).
       piece: query points filtered at once (bounded memory: (piece, k, 3) floats).
+      filtered: only the first this many query points are filtered (the others only lend
+        their normals: `filter_completed`'s added neighbours); None: all M.
     Returns:
       ((M, 3) float32 normals, (M,) bool: which points had their k nearest in the query).
     """
@@ -114,8 +116,9 @@ def filter_query(tree: cKDTree, points: np.ndarray, query: np.ndarray, normals: 
     position[query] = np.arange(query.size)
     out = np.array(normals, dtype=np.float32)
     complete = np.zeros(query.size, dtype=bool)
-    for start in range(0, query.size, piece):
-        rows = np.arange(start, min(start + piece, query.size))
+    stop = query.size if filtered is None else filtered
+    for start in range(0, stop, piece):
+        rows = np.arange(start, min(start + piece, stop))
         around = position[neighbour_rows(tree, points, query[rows], k)]
         full = (around >= 0).all(axis=1)
         rows, around = rows[full], around[full]
@@ -170,5 +173,5 @@ def filter_completed(tree: cKDTree, points: np.ndarray, query: np.ndarray,
         weight = np.concatenate([np.asarray(weight, np.float32),
                                  np.asarray(more_weight, np.float32)])
     out, complete = filter_query(tree, points, query, normals, weight, k, max_angle,
-                                 piece=piece)
+                                 piece=piece, filtered=m)
     return out[:m], complete[:m], int(extra.size)
